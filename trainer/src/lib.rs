@@ -7,7 +7,10 @@
 //! - [`preprocess`]: images and instructions to model inputs, as transformers' processor.
 //! - [`weights`]: loading safetensors checkpoints (single file or sharded) by tensor name.
 //! - [`vggt`]: the frozen VGGT geometry teacher and the teacher-feature cache builder.
+//! - [`aten_ext`]: ATen functions tch does not bind (fused AdamW, `_foreach_*`, allocator
+//!   counters), compiled from `csrc/aten_ext.cpp`.
 
+pub mod aten_ext;
 pub mod checkpoint;
 pub mod collective;
 pub mod error;

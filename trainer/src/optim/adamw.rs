@@ -18,14 +18,15 @@
 mod config;
 mod state;
 
-use std::collections::{HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 
 use tch::{Kind, Tensor};
 
-pub use config::AdamWConfig;
 use config::check_rate;
+pub use config::{AdamWConfig, AdamWImplementation};
 
 use super::OptimError;
+use crate::aten_ext::{FusedAdamW, foreach_add_scalar_, foreach_copy_, fused_adamw_};
 
 /// Parameters that share a learning rate and weight decay.
 #[derive(Debug)]
@@ -52,6 +53,9 @@ struct ParamState {
     /// Steps this parameter took; it lags the optimizer's count while its gradient is
     /// undefined, as torch's per-parameter `step`, so its bias correction starts afresh.
     step: u64,
+    /// `step` as the float32 scalar on the parameter's device that the fused kernel reads;
+    /// made on first use and after a state load.
+    step_tensor: Option<Tensor>,
 }
 
 #[derive(Debug)]
@@ -170,6 +174,15 @@ impl AdamW {
                 beta2,
                 eps,
             };
+            let device = group.params.first().map(|s| s.param.device());
+            let implementation = self
+                .config
+                .implementation
+                .resolve(device.unwrap_or(tch::Device::Cpu));
+            if implementation == AdamWImplementation::Fused {
+                fused_group_update(&mut group.params, hyper)?;
+                continue;
+            }
             for state in &mut group.params {
                 let grad = state.param.grad();
                 if grad.defined() {
@@ -198,6 +211,13 @@ impl AdamW {
     /// The parameters in group order, e.g. for [`super::clip_grad_norm`].
     pub fn params(&self) -> impl Iterator<Item = &Tensor> {
         self.param_states().map(|s| &s.param)
+    }
+
+    /// The fp32 master copy of the bf16/f16 parameter `name` (what the update runs on).
+    pub fn master(&self, name: &str) -> Option<&Tensor> {
+        self.param_states()
+            .find(|s| s.name == name)
+            .and_then(|s| s.master.as_ref())
     }
 
     fn param_states(&self) -> impl Iterator<Item = &ParamState> {
@@ -239,6 +259,7 @@ impl ParamState {
             param,
             master,
             step: 0,
+            step_tensor: None,
         })
     }
 
@@ -250,6 +271,7 @@ impl ParamState {
     /// In-place tch ops also return the tensor they changed; `let _` drops that handle.
     fn update(&mut self, grad: &Tensor, h: Hyper) -> Result<(), OptimError> {
         self.step += 1;
+        self.step_tensor = None;
         let target = self.master.as_ref().unwrap_or(&self.param).shallow_clone();
         let grad = grad.f_to_kind(target.kind())?;
         let grad = &grad;
@@ -280,6 +302,63 @@ impl ParamState {
         }
         Ok(())
     }
+}
+
+/// One fused AdamW update of every parameter of a group that has a gradient: the parameters
+/// (or their fp32 masters) are partitioned by dtype and device, as the kernel requires, and
+/// the bf16 parameters then take their masters' rounded values in one multi-tensor copy.
+fn fused_group_update(states: &mut [ParamState], h: Hyper) -> Result<(), OptimError> {
+    let mut active: Vec<(&mut ParamState, Tensor)> = states
+        .iter_mut()
+        .filter_map(|s| {
+            let grad = s.param.grad();
+            grad.defined().then_some((s, grad))
+        })
+        .collect();
+    let mut partitions: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+    for (index, (state, grad)) in active.iter_mut().enumerate() {
+        state.step += 1;
+        let target = state.master.as_ref().unwrap_or(&state.param);
+        if grad.kind() != target.kind() {
+            *grad = grad.f_to_kind(target.kind())?;
+        }
+        if state.step_tensor.is_none() {
+            let step = Tensor::from((state.step - 1) as f32).f_to_device(target.device())?;
+            state.step_tensor = Some(step);
+        }
+        let key = format!("{:?}/{:?}", target.kind(), target.device());
+        partitions.entry(key).or_default().push(index);
+    }
+    let hyper = FusedAdamW {
+        lr: h.lr,
+        beta1: h.beta1,
+        beta2: h.beta2,
+        weight_decay: h.weight_decay,
+        eps: h.eps,
+    };
+    for indices in partitions.values() {
+        let members: Vec<&(&mut ParamState, Tensor)> =
+            indices.iter().map(|&i| &active[i]).collect();
+        let targets: Vec<&Tensor> = members
+            .iter()
+            .map(|(s, _)| s.master.as_ref().unwrap_or(&s.param))
+            .collect();
+        let grads: Vec<&Tensor> = members.iter().map(|(_, g)| g).collect();
+        let exp_avgs: Vec<&Tensor> = members.iter().map(|(s, _)| &s.exp_avg).collect();
+        let exp_avg_sqs: Vec<&Tensor> = members.iter().map(|(s, _)| &s.exp_avg_sq).collect();
+        let steps: Vec<&Tensor> = members
+            .iter()
+            .map(|(s, _)| s.step_tensor.as_ref().expect("made above"))
+            .collect();
+        foreach_add_scalar_(&steps, 1.0)?;
+        fused_adamw_(&targets, &grads, &exp_avgs, &exp_avg_sqs, &steps, hyper)?;
+        let (params, masters): (Vec<&Tensor>, Vec<&Tensor>) = members
+            .iter()
+            .filter_map(|(s, _)| s.master.as_ref().map(|m| (&s.param, m)))
+            .unzip();
+        foreach_copy_(&params, &masters)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -430,5 +509,146 @@ mod tests {
         assert!(fresh.equal(&p16));
         let again: HashMap<String, Tensor> = restored.state_tensors().into_iter().collect();
         assert!(again["master.w"].equal(master));
+    }
+
+    /// Runs `steps` AdamW steps with `implementation` on fresh copies of `start` (fp32 or,
+    /// with `kind` BFloat16, bf16 parameters with fp32 masters); the second parameter gets
+    /// no gradient on the first step, so its own step count lags. Returns the fp32 values
+    /// the update produced (masters where there are some) and the state.
+    fn run(
+        implementation: AdamWImplementation,
+        kind: Kind,
+        steps: usize,
+    ) -> (Vec<Tensor>, HashMap<String, Tensor>) {
+        let starts = [vec![1.0f32, -0.5, 2.0, 0.25], vec![0.75f32, -3.0]];
+        let params: Vec<Tensor> = starts
+            .iter()
+            .map(|v| Tensor::from_slice(v).to_kind(kind).set_requires_grad(true))
+            .collect();
+        let config = AdamWConfig {
+            implementation,
+            ..AdamWConfig::default()
+        };
+        let groups = vec![ParamGroup {
+            name: "g".into(),
+            params: vec![
+                ("a".into(), params[0].shallow_clone()),
+                ("b".into(), params[1].shallow_clone()),
+            ],
+            lr: 1e-2,
+            weight_decay: Some(0.1),
+        }];
+        let mut opt = AdamW::new(groups, config).unwrap();
+        for step in 0..steps {
+            opt.zero_grad();
+            let g = (step as f64 + 1.0) * 0.5;
+            let mut loss = (&params[0] * &params[0]).sum(Kind::Float) * g;
+            if step > 0 {
+                loss = loss + (&params[1] * g).sum(Kind::Float);
+            }
+            loss.backward();
+            opt.step().unwrap();
+        }
+        let state: HashMap<String, Tensor> = opt.state_tensors().into_iter().collect();
+        let values = ["a", "b"]
+            .iter()
+            .zip(&params)
+            .map(|(name, p)| match state.get(&format!("master.{name}")) {
+                Some(master) => master.copy(),
+                None => p.copy(),
+            })
+            .collect();
+        (values, state)
+    }
+
+    #[test]
+    fn fused_adamw_agrees_with_the_per_parameter_update() {
+        for kind in [Kind::Float, Kind::BFloat16] {
+            let (fused, fused_state) = run(AdamWImplementation::Fused, kind, 5);
+            let (single, single_state) = run(AdamWImplementation::PerParameter, kind, 5);
+            for (f, s) in fused.iter().zip(&single) {
+                assert_eq!(f.kind(), Kind::Float);
+                let diff = (f - s).abs().max().double_value(&[]);
+                assert!(diff < 1e-6, "{kind:?}: fused {f:?} vs per-parameter {s:?}");
+            }
+            for (name, tensor) in &single_state {
+                let other = &fused_state[name];
+                let diff = (other.to_kind(Kind::Double) - tensor.to_kind(Kind::Double))
+                    .abs()
+                    .max()
+                    .double_value(&[]);
+                assert!(diff < 1e-6, "{kind:?}: state `{name}` differs by {diff}");
+            }
+            // The lagging parameter took one step fewer, in both forms.
+            assert_eq!(fused_state["step.b"].int64_value(&[]), 4);
+            // The bf16 parameters hold their masters' rounded values.
+            if kind == Kind::BFloat16 {
+                assert!(fused[0].abs().sum(Kind::Float).double_value(&[]) > 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn auto_picks_the_fused_kernel_only_on_a_gpu() {
+        let auto = AdamWImplementation::Auto;
+        assert_eq!(
+            auto.resolve(tch::Device::Cpu),
+            AdamWImplementation::PerParameter
+        );
+        assert_eq!(
+            auto.resolve(tch::Device::Cuda(0)),
+            AdamWImplementation::Fused
+        );
+        let per = AdamWImplementation::PerParameter;
+        assert_eq!(per.resolve(tch::Device::Cuda(0)), per);
+        let config: AdamWConfig = serde_json::from_str(r#"{"implementation": "fused"}"#).unwrap();
+        assert_eq!(config.implementation, AdamWImplementation::Fused);
+        assert!(serde_json::from_str::<AdamWConfig>(r#"{"implementation": "apex"}"#).is_err());
+    }
+
+    #[test]
+    fn a_fused_run_resumes_from_its_state() {
+        // Steps 1-3, save, load into a fresh optimizer, steps 4-5: the step tensors the
+        // fused kernel reads are rebuilt from the loaded counts.
+        let (straight, _) = run(AdamWImplementation::Fused, Kind::Float, 5);
+        let p = Tensor::from_slice(&[1.0f32, -0.5, 2.0, 0.25]).set_requires_grad(true);
+        let config = AdamWConfig {
+            implementation: AdamWImplementation::Fused,
+            ..AdamWConfig::default()
+        };
+        let make = |p: &Tensor| {
+            let groups = vec![ParamGroup {
+                name: "g".into(),
+                params: vec![("a".into(), p.shallow_clone())],
+                lr: 1e-2,
+                weight_decay: Some(0.1),
+            }];
+            AdamW::new(groups, config.clone()).unwrap()
+        };
+        let step = |opt: &mut AdamW, p: &Tensor, i: usize| {
+            opt.zero_grad();
+            ((p * p).sum(Kind::Float) * ((i as f64 + 1.0) * 0.5)).backward();
+            opt.step().unwrap();
+        };
+        let mut first = make(&p);
+        for i in 0..3 {
+            step(&mut first, &p, i);
+        }
+        let saved: HashMap<String, Tensor> = first
+            .state_tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.copy()))
+            .collect();
+        let q = p.detach().copy().set_requires_grad(true);
+        let mut second = make(&q);
+        second.load_state(&saved, 3).unwrap();
+        for i in 3..5 {
+            step(&mut second, &q, i);
+        }
+        assert!(
+            q.allclose(&straight[0], 0.0, 1e-7, false),
+            "{q:?} vs {:?}",
+            straight[0]
+        );
     }
 }

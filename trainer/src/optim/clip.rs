@@ -3,6 +3,7 @@
 use tch::{Kind, Tensor};
 
 use super::OptimError;
+use crate::aten_ext::{foreach_mul_tensor_, foreach_norm_f32};
 
 /// The gradient norm a clip measured, for metrics and for skipping bad steps.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -46,6 +47,9 @@ pub fn clip_grad_norm<'a>(
         });
     };
     let device = first.device();
+    if device.is_cuda() {
+        return clip_multi_tensor(&grads, max_norm);
+    }
     let norms = grads
         .iter()
         .map(|g| Ok(tensor_norm(g)?.f_to_device(device)?))
@@ -72,6 +76,36 @@ pub fn clip_grad_norm<'a>(
         if clipped {
             let _ = grad.f_mul_(&coef.f_to_device(grad.device())?)?;
         }
+    }
+    Ok(GradNorm {
+        total_norm,
+        clipped,
+    })
+}
+
+/// The GPU form, as torch's `clip_grad_norm_(foreach=True)`: one multi-tensor norm kernel,
+/// one sync for the total (the caller needs it on the host anyway), and one multi-tensor
+/// multiply by the clamped coefficient, read on the device.
+fn clip_multi_tensor(grads: &[Tensor], max_norm: f64) -> Result<GradNorm, OptimError> {
+    let refs: Vec<&Tensor> = grads.iter().collect();
+    let norms = foreach_norm_f32(&refs)?;
+    let total = Tensor::f_stack(&norms, 0)?.f_norm()?;
+    let total_norm = total.f_double_value(&[])?;
+    if !total_norm.is_finite() {
+        return Ok(GradNorm {
+            total_norm,
+            clipped: false,
+        });
+    }
+    let clipped = max_norm / (total_norm + 1e-6) < 1.0;
+    if clipped {
+        let coef = total
+            .f_add_scalar(1e-6)?
+            .f_reciprocal()?
+            .f_mul_scalar(max_norm)?
+            .f_clamp_max(1.0)?;
+        let _guard = tch::no_grad_guard();
+        foreach_mul_tensor_(&refs, &coef)?;
     }
     Ok(GradNorm {
         total_norm,
@@ -115,6 +149,38 @@ mod tests {
         let a = grad_values(&params[0]);
         assert!((a[0] as f64 - 3.0 * coef).abs() < 1e-6 && (a[1] as f64 - 4.0 * coef).abs() < 1e-6);
         assert!((grad_values(&params[1])[0] as f64 - 12.0 * coef).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_multi_tensor_form_clips_as_the_per_tensor_form() {
+        // The GPU path, run on the CPU: same norm and same clipped gradients, bf16 included.
+        for kind in [Kind::Float, Kind::BFloat16] {
+            let make = || {
+                [[3.0f32, 4.0].as_slice(), &[12.0]]
+                    .iter()
+                    .map(|g| {
+                        let param = Tensor::zeros([g.len() as i64], (kind, tch::Device::Cpu))
+                            .set_requires_grad(true);
+                        (&param * Tensor::from_slice(g).to_kind(kind))
+                            .sum(Kind::Float)
+                            .backward();
+                        param
+                    })
+                    .collect::<Vec<_>>()
+            };
+            let (per_tensor, multi) = (make(), make());
+            let a = clip_grad_norm(&per_tensor, 1.3).unwrap();
+            let grads: Vec<Tensor> = multi.iter().map(Tensor::grad).collect();
+            let b = clip_multi_tensor(&grads, 1.3).unwrap();
+            assert_eq!(a, b, "{kind:?}");
+            for (x, y) in per_tensor.iter().zip(&multi) {
+                assert!(x.grad().equal(&y.grad()), "{kind:?}");
+            }
+        }
+        let nan = [param_with_grad(&[f32::NAN, 1.0])];
+        let grads: Vec<Tensor> = nan.iter().map(Tensor::grad).collect();
+        let norm = clip_multi_tensor(&grads, 1.0).unwrap();
+        assert!(norm.total_norm.is_nan() && !norm.clipped);
     }
 
     #[test]

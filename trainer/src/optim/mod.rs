@@ -65,5 +65,7 @@ pub enum OptimError {
     #[error("optimizer state `{name}`: {message}")]
     StateValue { name: String, message: String },
     #[error(transparent)]
+    Aten(#[from] crate::aten_ext::AtenError),
+    #[error(transparent)]
     Torch(#[from] tch::TchError),
 }

@@ -8,12 +8,14 @@
 
 use std::collections::HashMap;
 
-use tch::{Device, Tensor, nn};
+use tch::{Device, Kind, Tensor, nn};
 
 use super::config::SgWamConfig;
 use super::policy::{DYNAMICS_TOKENS, PREDICTOR_PROJECTOR, VLM, encode_with_dynamics_tokens};
 use super::world_predictor::PredictionProjector;
+use crate::aten_ext::{foreach_copy_, foreach_lerp_scalar_};
 use crate::error::ModelError;
+use crate::optim::OptimError;
 use crate::qwen3_5::{MultimodalBatch, Qwen3_5Config, Qwen3_5Model};
 
 #[derive(Debug)]
@@ -30,6 +32,9 @@ pub struct EmaTarget {
     /// fp32 masters of the pairs' EMA side when the pathway computes in bf16 (see
     /// [`Self::convert_to_bf16`]), in `pairs` order.
     masters: Option<Vec<Tensor>>,
+    /// The optimizer's fp32 masters of the pairs' online side, in `pairs` order, when the
+    /// online parameters are bf16 (see [`Self::follow_masters`]).
+    online_masters: Option<Vec<Tensor>>,
 }
 
 impl EmaTarget {
@@ -70,6 +75,7 @@ impl EmaTarget {
             pairs,
             names,
             masters: None,
+            online_masters: None,
         };
         target.vs.freeze();
         target.copy_from_online();
@@ -85,28 +91,61 @@ impl EmaTarget {
         });
     }
 
-    /// Θ̄ ← μΘ̄ + (1 − μ)Θ, once per optimizer step. With fp32 masters the rule runs on them
-    /// and the bf16 copies take their rounded values: with μ = 0.999 a bf16 EMA would round
-    /// nearly every update away.
-    pub fn update(&self) {
+    /// Θ̄ ← μΘ̄ + (1 − μ)Θ, once per optimizer step, as multi-tensor kernels (a few launches
+    /// on a GPU instead of three per tensor). With fp32 masters the rule runs on them and the
+    /// bf16 copies take their rounded values: with μ = 0.999 a bf16 EMA would round nearly
+    /// every update away. Θ is then the optimizer's fp32 master of each online parameter
+    /// when [`Self::follow_masters`] gave them (the bf16 parameter is its rounding), else
+    /// the online parameter itself.
+    pub fn update(&self) -> Result<(), OptimError> {
         let weight = 1.0 - self.momentum;
-        tch::no_grad(|| match &self.masters {
+        let _guard = tch::no_grad_guard();
+        let online: Vec<Tensor> = match (&self.online_masters, &self.masters) {
+            (Some(sources), _) => sources.iter().map(Tensor::shallow_clone).collect(),
+            (None, Some(_)) => self
+                .pairs
+                .iter()
+                .map(|(_, online)| online.to_kind(Kind::Float))
+                .collect(),
+            (None, None) => self.pairs.iter().map(|(_, o)| o.shallow_clone()).collect(),
+        };
+        let online: Vec<&Tensor> = online.iter().collect();
+        let ema: Vec<&Tensor> = self.pairs.iter().map(|(ema, _)| ema).collect();
+        match &self.masters {
             Some(masters) => {
-                for ((ema, online), master) in self.pairs.iter().zip(masters) {
-                    let _ = master
-                        .shallow_clone()
-                        .lerp_(&online.to_kind(master.kind()), weight);
-                    ema.shallow_clone().copy_(master);
-                }
+                let masters: Vec<&Tensor> = masters.iter().collect();
+                foreach_lerp_scalar_(&masters, &online, weight)?;
+                foreach_copy_(&ema, &masters)?;
             }
-            None => {
-                for (ema, online) in &self.pairs {
-                    let _ = ema
-                        .shallow_clone()
-                        .lerp_(&online.to_kind(ema.kind()), weight);
-                }
-            }
-        });
+            None => foreach_lerp_scalar_(&ema, &online, weight)?,
+        }
+        Ok(())
+    }
+
+    /// Makes [`Self::update`] follow the optimizer's fp32 master weights (`master(name)` for
+    /// each online parameter the pathway copies) instead of their bf16 roundings. Every pair
+    /// must have one, else nothing changes and the names without one are returned.
+    pub fn follow_masters<'a>(
+        &mut self,
+        master: impl Fn(&str) -> Option<&'a Tensor>,
+    ) -> Result<(), Vec<String>> {
+        let found: Vec<Option<Tensor>> = self
+            .names
+            .iter()
+            .map(|name| master(name).map(Tensor::shallow_clone))
+            .collect();
+        let missing: Vec<String> = self
+            .names
+            .iter()
+            .zip(&found)
+            .filter(|(_, m)| m.is_none())
+            .map(|(n, _)| n.clone())
+            .collect();
+        if !missing.is_empty() {
+            return Err(missing);
+        }
+        self.online_masters = Some(found.into_iter().flatten().collect());
+        Ok(())
     }
 
     /// Makes the pathway compute in bf16 while keeping fp32 masters of every EMA tensor

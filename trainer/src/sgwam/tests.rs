@@ -130,7 +130,7 @@ fn ema_starts_equal_and_follows_the_closed_form() {
                 .shallow_clone()
                 .g_add_(&(online.ones_like() * (0.01 * k as f64)));
         });
-        policy.update_ema();
+        policy.update_ema().unwrap();
         expected = expected + online.copy() * ((1.0 - mu) * mu.powi(3 - k));
     }
     let diff = (&ema - &expected).abs().max().double_value(&[]);
@@ -300,4 +300,57 @@ fn an_exported_policy_predicts_what_the_training_policy_predicts() {
     let actual = deployed.predict_actions(&batch.current).unwrap();
     assert!(actual.equal(&expected));
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Every online parameter's gradient of the total loss, by name (zeros where none arrived).
+fn gradients_of_total(
+    policy: &SgWamPolicy,
+    batch: &TrainingBatch,
+    mode: crate::qwen3_5::checkpointing::ActivationCheckpointing,
+) -> Vec<(String, Tensor)> {
+    use crate::qwen3_5::checkpointing::Recompute;
+    zero_grads(policy);
+    let targets = policy.ema_targets(batch).unwrap();
+    // The same flow-matching noise and timesteps in every mode.
+    tch::manual_seed(11);
+    let mut recompute = Recompute::new();
+    let losses = policy
+        .losses_checkpointed(batch, targets.as_ref(), mode, Some(&mut recompute))
+        .unwrap();
+    recompute.backward(&losses.total);
+    let mut named = Vec::new();
+    let mut variables: Vec<(String, Tensor)> = policy.vs.variables().into_iter().collect();
+    variables.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, t) in variables {
+        if !t.requires_grad() {
+            continue;
+        }
+        let grad = t.grad();
+        let grad = if grad.defined() { grad.copy() } else { t.zeros_like() };
+        named.push((name, grad));
+    }
+    named
+}
+
+#[test]
+fn activation_checkpointing_gives_the_gradients_of_the_plain_backward() {
+    use crate::qwen3_5::checkpointing::ActivationCheckpointing as Mode;
+    let config = SgWamConfig::tiny();
+    let policy = policy(&config);
+    let batch = batch_for(&policy, &samples(&config, 2));
+    let plain = gradients_of_total(&policy, &batch, Mode::Off);
+    let reached = plain
+        .iter()
+        .filter(|(_, g)| g.abs().sum(Kind::Float).double_value(&[]) > 0.0)
+        .count();
+    assert!(reached > plain.len() / 2, "only {reached} of {} got gradient", plain.len());
+    for mode in [Mode::Decoder, Mode::DecoderAndVision] {
+        let checkpointed = gradients_of_total(&policy, &batch, mode);
+        assert_eq!(checkpointed.len(), plain.len());
+        for ((name, a), (_, b)) in plain.iter().zip(&checkpointed) {
+            let scale = a.abs().max().double_value(&[]).max(1e-12);
+            let diff = (a - b).abs().max().double_value(&[]);
+            assert!(diff <= 1e-5 * scale.max(1.0), "{mode:?}: `{name}` differs by {diff}");
+        }
+    }
 }

@@ -19,6 +19,36 @@ pub struct AdamWConfig {
     /// The decay of groups that do not set their own. starVLA's 1e-8 is, in effect, none.
     #[serde(default = "default_weight_decay")]
     pub weight_decay: f64,
+    /// How the update runs; the math is the same.
+    #[serde(default)]
+    pub implementation: AdamWImplementation,
+}
+
+/// Which kernels run the AdamW update.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AdamWImplementation {
+    /// `fused` for parameters on a GPU, `per_parameter` on the CPU.
+    #[default]
+    Auto,
+    /// torch's `_single_tensor_adamw` op by op (`AdamW(foreach=False)`): bit-identical to a
+    /// Python run on the same libtorch, about a dozen kernels per parameter.
+    PerParameter,
+    /// torch's `_fused_adamw_` (`AdamW(fused=True)`): a few multi-tensor kernels for all
+    /// parameters of a group. Agrees with the per-parameter form to rounding (it evaluates
+    /// the same expression in one kernel, in a different order).
+    Fused,
+}
+
+impl AdamWImplementation {
+    /// Resolves `Auto` for parameters that live on `device`.
+    pub fn resolve(self, device: tch::Device) -> Self {
+        match self {
+            Self::Auto if device.is_cuda() => Self::Fused,
+            Self::Auto => Self::PerParameter,
+            other => other,
+        }
+    }
 }
 
 fn default_beta1() -> f64 {
@@ -44,6 +74,7 @@ impl Default for AdamWConfig {
             beta2: default_beta2(),
             eps: default_eps(),
             weight_decay: default_weight_decay(),
+            implementation: AdamWImplementation::Auto,
         }
     }
 }

@@ -52,6 +52,7 @@ impl AdamW {
                 .exp_avg_sq
                 .f_copy_(&tensors[&format!("exp_avg_sq.{}", state.name)])?;
             state.step = step;
+            state.step_tensor = None;
             if let Some(master) = &mut state.master {
                 master.f_copy_(&tensors[&format!("master.{}", state.name)])?;
                 state.param.f_copy_(master)?;

@@ -1,0 +1,142 @@
+// ATen functions that tch 0.24 does not bind. Its generator skips operators that take lists
+// of tensors to update in place (`_fused_adamw_`, `_foreach_*_`), and libtorch's allocator
+// counters are not operators at all. These are the
+// kernels `torch.optim.AdamW(fused=True)`, `clip_grad_norm_(foreach=True)` and
+// `torch._foreach_lerp_` EMA updates run, so the Rust optimizer launches a few kernels per
+// step instead of a dozen per parameter.
+//
+// Tensors cross as `at::Tensor*` (what tch's `Tensor::as_ptr` is). Every function catches
+// C++ exceptions and writes the message into `err`, returning nonzero; Rust turns that into
+// an error (see trainer/src/aten_ext.rs).
+
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/_foreach_add.h>
+#include <ATen/ops/_foreach_copy.h>
+#include <ATen/ops/_foreach_lerp.h>
+#include <ATen/ops/_foreach_mul.h>
+#include <ATen/ops/_foreach_norm.h>
+#include <ATen/ops/_fused_adamw.h>
+#include <c10/core/CachingDeviceAllocator.h>
+
+#include <cstdio>
+#include <exception>
+#include <vector>
+
+namespace {
+
+std::vector<at::Tensor> to_list(at::Tensor* const* tensors, size_t n) {
+  std::vector<at::Tensor> list;
+  list.reserve(n);
+  for (size_t i = 0; i < n; ++i) list.push_back(*tensors[i]);
+  return list;
+}
+
+int report(const std::exception& e, char* err, size_t err_len) {
+  if (err_len > 0) std::snprintf(err, err_len, "%s", e.what());
+  return 1;
+}
+
+}  // namespace
+
+extern "C" {
+
+// AdamW over `n` parameters of one dtype and device, in place: torch's `_fused_adamw_`.
+// `steps` are float32 scalars on the parameters' device, already incremented for this step.
+int sgwam_fused_adamw(at::Tensor* const* params, at::Tensor* const* grads,
+                      at::Tensor* const* exp_avgs, at::Tensor* const* exp_avg_sqs,
+                      at::Tensor* const* steps, size_t n, double lr, double beta1, double beta2,
+                      double weight_decay, double eps, char* err, size_t err_len) {
+  try {
+    at::_fused_adamw_(to_list(params, n), to_list(grads, n), to_list(exp_avgs, n),
+                      to_list(exp_avg_sqs, n), /*max_exp_avg_sqs=*/{}, to_list(steps, n), lr,
+                      beta1, beta2, weight_decay, eps, /*amsgrad=*/false, /*maximize=*/false);
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+// self[i] += scalar.
+int sgwam_foreach_add_scalar(at::Tensor* const* self, size_t n, double scalar, char* err,
+                             size_t err_len) {
+  try {
+    at::_foreach_add_(to_list(self, n), at::Scalar(scalar));
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+// self[i] *= factor (a one-element tensor, so no host sync is needed to read it).
+int sgwam_foreach_mul_tensor(at::Tensor* const* self, size_t n, const at::Tensor* factor,
+                             char* err, size_t err_len) {
+  try {
+    at::_foreach_mul_(to_list(self, n), *factor);
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+// self[i] = lerp(self[i], ends[i], weight).
+int sgwam_foreach_lerp_scalar(at::Tensor* const* self, at::Tensor* const* ends, size_t n,
+                              double weight, char* err, size_t err_len) {
+  try {
+    at::_foreach_lerp_(to_list(self, n), to_list(ends, n), at::Scalar(weight));
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+// self[i].copy_(src[i]), converting dtypes where they differ.
+int sgwam_foreach_copy(at::Tensor* const* self, at::Tensor* const* src, size_t n, char* err,
+                       size_t err_len) {
+  try {
+    at::_foreach_copy_(to_list(self, n), to_list(src, n));
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+// out[i] = new tensor holding the float32 L2 norm of self[i]; the caller owns and frees them
+// (tch's Tensor::from_ptr takes ownership).
+int sgwam_foreach_norm_f32(at::Tensor* const* self, size_t n, at::Tensor** out, char* err,
+                           size_t err_len) {
+  try {
+    auto norms = at::_foreach_norm(to_list(self, n), at::Scalar(2.0), at::ScalarType::Float);
+    for (size_t i = 0; i < n; ++i) out[i] = new at::Tensor(std::move(norms[i]));
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+// The CUDA caching allocator's byte counts on `device` (what torch.cuda.memory_allocated,
+// max_memory_allocated, memory_reserved and max_memory_reserved return): out[0..4] =
+// allocated, peak allocated, reserved, peak reserved. With `reset_peak` the cached free
+// blocks are then released and the peaks restart from the current values
+// (torch.cuda.empty_cache + reset_peak_memory_stats).
+int sgwam_cuda_memory_stats(int device, int reset_peak, int64_t* out, char* err,
+                            size_t err_len) {
+  try {
+    auto* allocator = c10::getDeviceAllocator(c10::DeviceType::CUDA);
+    auto index = static_cast<c10::DeviceIndex>(device);
+    auto stats = allocator->getDeviceStats(index);
+    const auto aggregate = static_cast<size_t>(c10::CachingAllocator::StatType::AGGREGATE);
+    out[0] = stats.allocated_bytes[aggregate].current;
+    out[1] = stats.allocated_bytes[aggregate].peak;
+    out[2] = stats.reserved_bytes[aggregate].current;
+    out[3] = stats.reserved_bytes[aggregate].peak;
+    if (reset_peak) {
+      allocator->emptyCache();
+      allocator->resetPeakStats(index);
+    }
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+}  // extern "C"
