@@ -74,21 +74,20 @@ impl BatchBuilder {
         let main_view_tokens =
             main_view_token_indices(&current.input_ids, self.image_token_id, main_tokens)?;
         let teacher_features = self.teacher_features(samples, main_tokens as i64)?;
-        Ok(TrainingBatch {
-            current: to_device(current, device),
-            future: to_device(future, device),
-            main_view_tokens: main_view_tokens.to_device(device),
-            actions: action_tensor(samples.iter().map(|s| &s.actions), "actions")?
-                .to_device(device),
-            action_mask: mask_tensor(samples)?.to_device(device),
+        let batch = TrainingBatch {
+            current,
+            future,
+            main_view_tokens,
+            actions: action_tensor(samples.iter().map(|s| &s.actions), "actions")?,
+            action_mask: mask_tensor(samples)?,
             intervening_actions: action_tensor(
                 samples.iter().map(|s| &s.intervening_actions),
                 "intervening_actions",
-            )?
-            .to_device(device),
-            teacher_features: teacher_features.map(|t| t.to_device(device)),
+            )?,
+            teacher_features,
             noise_seeds: samples.iter().map(|s| (s.noise_seed >> 1) as i64).collect(),
-        })
+        };
+        Ok(batch.to_device(device))
     }
 
     fn multimodal(
@@ -224,11 +223,40 @@ fn mask_tensor(samples: &[TrainingSample]) -> Result<Tensor, ModelError> {
         .to_kind(Kind::Float))
 }
 
-fn to_device(batch: MultimodalBatch, device: Device) -> MultimodalBatch {
-    MultimodalBatch {
-        input_ids: batch.input_ids.to_device(device),
-        attention_mask: batch.attention_mask.to_device(device),
-        pixel_values: batch.pixel_values.to_device(device),
-        image_grid_thw: batch.image_grid_thw,
+impl TrainingBatch {
+    /// Every tensor on `device`. From pinned host memory the copies are asynchronous on
+    /// the current stream, which orders them before the kernels that read them.
+    pub fn to_device(self, device: Device) -> Self {
+        self.map(|t| {
+            if t.device() == device {
+                t
+            } else {
+                t.to_device_(device, t.kind(), true, false)
+            }
+        })
+    }
+
+    /// Every tensor in page-locked host memory, so copies to `device` (a GPU) can overlap.
+    pub fn pinned(self, device: Device) -> Self {
+        self.map(|t| t.pin_memory(device))
+    }
+
+    fn map(self, f: impl Fn(Tensor) -> Tensor) -> Self {
+        let multimodal = |b: MultimodalBatch| MultimodalBatch {
+            input_ids: f(b.input_ids),
+            attention_mask: f(b.attention_mask),
+            pixel_values: f(b.pixel_values),
+            image_grid_thw: b.image_grid_thw,
+        };
+        Self {
+            current: multimodal(self.current),
+            future: multimodal(self.future),
+            main_view_tokens: f(self.main_view_tokens),
+            actions: f(self.actions),
+            action_mask: f(self.action_mask),
+            intervening_actions: f(self.intervening_actions),
+            teacher_features: self.teacher_features.map(&f),
+            noise_seeds: self.noise_seeds,
+        }
     }
 }

@@ -1,0 +1,280 @@
+//! The data pipeline in front of the training step: samples from the source, preprocessed
+//! into a batch (resize, patches, tokens), pinned, then copied to the device.
+//!
+//! With `train.prefetch_batches > 0` a thread of its own reads and preprocesses up to that
+//! many batches ahead, so the training thread only waits for the host-to-device copy (on a
+//! GPU, preprocessing on the training thread cost 118–153 ms a step, a third of it). The
+//! batches and their order are the same as without it: the thread owns the source and
+//! walks it in order. The resume cursor is the one after the last batch *handed out*, not
+//! after the last one read ahead, so a checkpoint never skips the prefetched batches.
+
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::thread::JoinHandle;
+
+use anyhow::Context;
+use tch::Device;
+
+use super::trainer::SampleSource;
+use crate::sgwam::batch::BatchBuilder;
+use crate::sgwam::policy::TrainingBatch;
+
+/// A source that can move to the prefetch thread.
+pub type SendSource = Box<dyn SampleSource + Send>;
+
+/// A batch on its way to the device.
+pub struct PreparedBatch {
+    /// On the CPU, pinned when the training device is a GPU.
+    pub batch: TrainingBatch,
+    pub samples: usize,
+    /// The source's cursor after this batch.
+    pub cursor: serde_json::Value,
+}
+
+enum Worker {
+    /// Not reading ahead: the source is here (depth 0, or the thread is not started yet).
+    Idle(SendSource),
+    Running {
+        batches: Receiver<anyhow::Result<PreparedBatch>>,
+        thread: JoinHandle<SendSource>,
+    },
+    /// Only while switching between the other two.
+    Switching,
+}
+
+pub struct DataPipeline {
+    worker: Worker,
+    builder: Arc<BatchBuilder>,
+    batch_size: usize,
+    depth: usize,
+    device: Device,
+    /// The cursor after the last batch handed out.
+    cursor: serde_json::Value,
+}
+
+impl DataPipeline {
+    pub fn new(
+        source: SendSource,
+        builder: BatchBuilder,
+        batch_size: usize,
+        depth: usize,
+        device: Device,
+    ) -> Self {
+        Self {
+            cursor: source.cursor(),
+            worker: Worker::Idle(source),
+            builder: Arc::new(builder),
+            batch_size,
+            depth,
+            device,
+        }
+    }
+
+    /// The next batch, on the training device, and how many samples it holds.
+    pub fn next(&mut self) -> anyhow::Result<(TrainingBatch, usize)> {
+        let prepared = match &mut self.worker {
+            Worker::Idle(source) if self.depth == 0 => {
+                prepare(source.as_mut(), &self.builder, self.batch_size, self.device)?
+            }
+            Worker::Idle(_) => {
+                self.start();
+                return self.next();
+            }
+            Worker::Running { batches, .. } => match batches.recv() {
+                Ok(prepared) => prepared?,
+                // The thread ended without sending its error: it panicked.
+                Err(_) => return Err(self.stop().unwrap_err()),
+            },
+            Worker::Switching => unreachable!("the pipeline is never left switching"),
+        };
+        self.cursor = prepared.cursor;
+        let batch = prepared.batch.to_device(self.device);
+        Ok((batch, prepared.samples))
+    }
+
+    /// The cursor after the last batch handed out (what a checkpoint records).
+    pub fn cursor(&self) -> serde_json::Value {
+        self.cursor.clone()
+    }
+
+    /// Moves the source to `cursor`, discarding what was read ahead.
+    pub fn restore(&mut self, cursor: &serde_json::Value) -> anyhow::Result<()> {
+        self.stop()?;
+        let Worker::Idle(source) = &mut self.worker else {
+            unreachable!("stop leaves the source here")
+        };
+        source.restore(cursor)?;
+        self.cursor = source.cursor();
+        Ok(())
+    }
+
+    fn start(&mut self) {
+        let Worker::Idle(source) = std::mem::replace(&mut self.worker, Worker::Switching) else {
+            unreachable!("start runs only when idle")
+        };
+        let (sender, batches) = sync_channel(self.depth);
+        let builder = Arc::clone(&self.builder);
+        let (batch_size, device) = (self.batch_size, self.device);
+        let thread = std::thread::Builder::new()
+            .name("sgwam-prefetch".into())
+            .spawn(move || read_ahead(source, &builder, batch_size, device, &sender))
+            .expect("spawning the prefetch thread");
+        self.worker = Worker::Running { batches, thread };
+    }
+
+    /// Stops reading ahead and takes the source back.
+    fn stop(&mut self) -> anyhow::Result<()> {
+        match std::mem::replace(&mut self.worker, Worker::Switching) {
+            Worker::Running { batches, thread } => {
+                // Closing the channel ends the thread at its next send.
+                drop(batches);
+                match thread.join() {
+                    Ok(source) => self.worker = Worker::Idle(source),
+                    Err(panic) => {
+                        let message = panic
+                            .downcast_ref::<String>()
+                            .map(String::as_str)
+                            .or_else(|| panic.downcast_ref::<&str>().copied())
+                            .unwrap_or("no message");
+                        anyhow::bail!("the data prefetch thread panicked: {message}");
+                    }
+                }
+            }
+            other => self.worker = other,
+        }
+        Ok(())
+    }
+}
+
+impl Drop for DataPipeline {
+    fn drop(&mut self) {
+        let _ = self.stop();
+    }
+}
+
+/// The prefetch thread: prepares batches in order until the channel closes or a batch
+/// fails (the error goes to the training thread, which ends the run with it).
+fn read_ahead(
+    mut source: SendSource,
+    builder: &BatchBuilder,
+    batch_size: usize,
+    device: Device,
+    sender: &SyncSender<anyhow::Result<PreparedBatch>>,
+) -> SendSource {
+    loop {
+        let prepared = prepare(source.as_mut(), builder, batch_size, device);
+        let failed = prepared.is_err();
+        if sender.send(prepared).is_err() || failed {
+            return source;
+        }
+    }
+}
+
+fn prepare(
+    source: &mut dyn SampleSource,
+    builder: &BatchBuilder,
+    batch_size: usize,
+    device: Device,
+) -> anyhow::Result<PreparedBatch> {
+    let samples = source.next_batch(batch_size)?;
+    let mut batch = builder
+        .build(&samples, Device::Cpu)
+        .context("preparing a training batch")?;
+    if device.is_cuda() {
+        batch = batch.pinned(device);
+    }
+    Ok(PreparedBatch {
+        batch,
+        samples: samples.len(),
+        cursor: source.cursor(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::preprocess::{ImageProcessorConfig, QwenTokenizer};
+    use crate::sgwam::batch::TrainingSample;
+    use crate::train::generated::{GeneratedSource, GeneratedSourceConfig};
+
+    fn source() -> GeneratedSource {
+        GeneratedSource::new(GeneratedSourceConfig {
+            episodes: 4,
+            image_size: 32,
+            seed: 9,
+            horizon: 8,
+            delta: 8,
+            teacher_tokens: 64,
+            teacher_dim: 16,
+            rank: 0,
+            world_size: 1,
+        })
+    }
+
+    fn pipeline(source: SendSource, depth: usize) -> DataPipeline {
+        let builder = BatchBuilder {
+            tokenizer: QwenTokenizer::byte_level(),
+            image_config: ImageProcessorConfig::default(),
+            image_token_id: crate::preprocess::byte_tokenizer::IMAGE_PAD_ID,
+            teacher_dim: 16,
+        };
+        DataPipeline::new(source, builder, 3, depth, Device::Cpu)
+    }
+
+    /// What identifies a batch: its actions and its token ids.
+    fn fingerprint(batch: &TrainingBatch) -> (Vec<f32>, Vec<i64>) {
+        let actions = Vec::<f32>::try_from(batch.actions.flatten(0, -1)).unwrap();
+        let ids = Vec::<i64>::try_from(batch.current.input_ids.flatten(0, -1)).unwrap();
+        (actions, ids)
+    }
+
+    #[test]
+    fn reading_ahead_hands_out_the_batches_in_order_and_resumes_after_the_last_one() {
+        let mut plain = pipeline(Box::new(source()), 0);
+        let mut ahead = pipeline(Box::new(source()), 2);
+        let mut cursors = Vec::new();
+        for _ in 0..4 {
+            let (a, n) = plain.next().unwrap();
+            let (b, m) = ahead.next().unwrap();
+            assert_eq!((n, m), (3, 3));
+            assert_eq!(fingerprint(&a), fingerprint(&b));
+            // The cursor counts what was handed out, not what the thread read ahead.
+            assert_eq!(plain.cursor(), ahead.cursor());
+            cursors.push(ahead.cursor());
+        }
+        // Back to the cursor after batch 2: batches 3 and 4 come again, in order.
+        let (third, _) = plain.next().unwrap();
+        ahead.restore(&cursors[1]).unwrap();
+        let (again, _) = ahead.next().unwrap();
+        let mut reference = pipeline(Box::new(source()), 0);
+        reference.restore(&cursors[1]).unwrap();
+        let (expected, _) = reference.next().unwrap();
+        assert_eq!(fingerprint(&again), fingerprint(&expected));
+        assert_ne!(fingerprint(&again), fingerprint(&third));
+    }
+
+    /// A source that fails on its second batch.
+    struct FailsSecond(u32);
+
+    impl SampleSource for FailsSecond {
+        fn next_batch(&mut self, batch_size: usize) -> anyhow::Result<Vec<TrainingSample>> {
+            self.0 += 1;
+            anyhow::ensure!(self.0 < 2, "shard 7 is corrupt");
+            Ok((0..batch_size as u64).map(|i| source().sample(i)).collect())
+        }
+        fn cursor(&self) -> serde_json::Value {
+            serde_json::json!(self.0)
+        }
+        fn restore(&mut self, _: &serde_json::Value) -> anyhow::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_source_error_reaches_the_training_thread_with_its_message() {
+        let mut ahead = pipeline(Box::new(FailsSecond(0)), 2);
+        assert!(ahead.next().is_ok());
+        let err = ahead.next().unwrap_err();
+        assert!(format!("{err:#}").contains("shard 7 is corrupt"), "{err:#}");
+    }
+}
