@@ -4,6 +4,7 @@
 use tch::{Device, Kind, Tensor, nn, nn::Module};
 
 use super::attention::{AttentionMask, GatedAttention};
+use super::checkpointing::Recompute;
 use super::config::{LayerType, Qwen3_5Config};
 use super::gated_delta_net::GatedDeltaNet;
 use super::mlp::SwiGluMlp;
@@ -56,7 +57,7 @@ impl DecoderLayer {
     fn forward(&self, xs: &Tensor, context: &LayerContext) -> Tensor {
         let normed = self.input_layernorm.forward(xs);
         let mixed = match &self.mixer {
-            Mixer::Linear(mixer) => mixer.forward(&normed, context.padding_mask),
+            Mixer::Linear(mixer) => mixer.forward(&normed, context.padding_mask.as_ref()),
             Mixer::Full(mixer) => mixer.forward(
                 &normed,
                 &context.cos,
@@ -73,14 +74,16 @@ impl DecoderLayer {
 }
 
 /// What every layer of one forward pass shares.
-struct LayerContext<'a> {
+/// What every layer reads besides the hidden states (owned, so a checkpointed run can keep
+/// it for its recomputation).
+struct LayerContext {
     cos: Tensor,
     sin: Tensor,
-    padding_mask: Option<&'a Tensor>,
+    padding_mask: Option<Tensor>,
     explicit_mask: Option<Tensor>,
 }
 
-impl LayerContext<'_> {
+impl LayerContext {
     fn attention_mask(&self) -> AttentionMask<'_> {
         match &self.explicit_mask {
             Some(mask) => AttentionMask::Explicit(mask),
@@ -142,17 +145,40 @@ impl TextModel {
         position_ids: &Tensor,
         padding_mask: Option<&Tensor>,
     ) -> Tensor {
+        self.forward_embeds_with(embeds, position_ids, padding_mask, None)
+    }
+
+    /// [`Self::forward_embeds`], recomputing the layers in the backward pass when
+    /// `recompute` is given (activation checkpointing, one layer per block).
+    pub fn forward_embeds_with<'a>(
+        &'a self,
+        embeds: &Tensor,
+        position_ids: &Tensor,
+        padding_mask: Option<&Tensor>,
+        recompute: Option<&mut Recompute<'a>>,
+    ) -> Tensor {
         let (cos, sin) = self.rotary.cos_sin(position_ids, embeds.kind());
         let context = LayerContext {
             cos,
             sin,
-            padding_mask,
+            padding_mask: padding_mask.map(Tensor::shallow_clone),
             explicit_mask: padding_mask.map(causal_padding_mask),
         };
-        let mut hidden = embeds.shallow_clone();
-        for layer in &self.layers {
-            hidden = layer.forward(&hidden, &context);
-        }
+        let hidden = match recompute {
+            Some(recompute) => {
+                let layers = &self.layers;
+                recompute.blocks(embeds, layers.len(), move |i, hidden| {
+                    layers[i].forward(hidden, &context)
+                })
+            }
+            None => {
+                let mut hidden = embeds.shallow_clone();
+                for layer in &self.layers {
+                    hidden = layer.forward(&hidden, &context);
+                }
+                hidden
+            }
+        };
         self.norm.forward(&hidden)
     }
 }

@@ -2,6 +2,7 @@
 //! and the multimodal glue, with Hugging Face parameter names so real checkpoints load as is.
 
 pub mod attention;
+pub mod checkpointing;
 pub mod config;
 pub mod decoder;
 pub mod delta_rule;

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use tch::{Device, Kind, Tensor, nn};
 
+use super::checkpointing::Recompute;
 use super::config::Qwen3_5Config;
 use super::decoder::TextModel;
 use super::rope_index::rope_positions;
@@ -73,6 +74,16 @@ impl Qwen3_5Model {
     /// Embeds tokens, runs the vision tower, scatters image features into the placeholder
     /// positions and computes M-RoPE positions.
     pub fn embed(&self, batch: &MultimodalBatch) -> Result<EmbeddedSequence, ModelError> {
+        self.embed_with(batch, None)
+    }
+
+    /// [`Self::embed`], recomputing the vision tower's blocks in the backward pass when
+    /// `recompute` is given.
+    pub fn embed_with<'a>(
+        &'a self,
+        batch: &MultimodalBatch,
+        recompute: Option<&mut Recompute<'a>>,
+    ) -> Result<EmbeddedSequence, ModelError> {
         let device = self.visual.device();
         let input_ids = batch.input_ids.to_device(device);
         let attention_mask = batch.attention_mask.to_device(device);
@@ -98,7 +109,11 @@ impl Qwen3_5Model {
         if !batch.image_grid_thw.is_empty() {
             let image_embeds = self
                 .visual
-                .forward(&batch.pixel_values.to_device(device), &batch.image_grid_thw)
+                .forward_with(
+                    &batch.pixel_values.to_device(device),
+                    &batch.image_grid_thw,
+                    recompute,
+                )
                 .to_kind(embeds.kind());
             embeds =
                 embeds.masked_scatter(&image_mask.unsqueeze(-1).expand_as(&embeds), &image_embeds);

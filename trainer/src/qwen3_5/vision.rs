@@ -1,6 +1,7 @@
 //! The Qwen3.5 vision tower (`model.visual.*`): patch embedding, interpolated learned position
 //! embeddings, 2-D rotary, bidirectional blocks per image, and the 2×2 patch merger.
 
+use super::checkpointing::Recompute;
 use tch::{Device, Tensor, nn, nn::Module};
 
 use super::config::Qwen3_5Config;
@@ -111,12 +112,52 @@ impl VisionBlock {
             .reshape([n, 3, self.num_heads, -1])
             .permute([1, 0, 2, 3]);
         let (query, key) = apply_vision_rotary(&qkv.get(0), &qkv.get(1), cos, sin);
-        let heads_first = |x: &Tensor| x.transpose(0, 1).unsqueeze(0);
-        let (query, key, value) = (
-            heads_first(&query),
-            heads_first(&key),
-            heads_first(&qkv.get(2)),
+        let attended = match segments {
+            // Frames of one size (every training batch): one batched attention call.
+            [first, rest @ ..] if rest.iter().all(|l| l == first) => {
+                let frames = segments.len() as i64;
+                let by_frame = |x: &Tensor| {
+                    x.reshape([frames, *first, self.num_heads, -1])
+                        .transpose(1, 2)
+                };
+                let head_dim = *query.size().last().expect("query has a head dimension");
+                Tensor::scaled_dot_product_attention(
+                    &by_frame(&query),
+                    &by_frame(&key),
+                    &by_frame(&qkv.get(2)),
+                    None::<Tensor>,
+                    0.0,
+                    false,
+                    Some((head_dim as f64).powf(-0.5)),
+                    false,
+                )
+                .transpose(1, 2)
+                .reshape([n, -1])
+            }
+            _ => self.attend_per_segment(&query, &key, &qkv.get(2), segments),
+        };
+        let hidden = xs + self.proj.forward(&attended);
+        let mlp = self.fc2.forward(
+            &self
+                .fc1
+                .forward(&self.norm2.forward(&hidden))
+                .gelu(self.approximate_gelu),
         );
+        hidden + mlp
+    }
+
+    /// Attention within each frame of `[N, heads, head_dim]` inputs, frame by frame (frames
+    /// of different sizes): `[N, heads · head_dim]`.
+    fn attend_per_segment(
+        &self,
+        query: &Tensor,
+        key: &Tensor,
+        value: &Tensor,
+        segments: &[i64],
+    ) -> Tensor {
+        let n = query.size()[0];
+        let heads_first = |x: &Tensor| x.transpose(0, 1).unsqueeze(0);
+        let (query, key, value) = (heads_first(query), heads_first(key), heads_first(value));
         let head_dim = query.size()[3];
         let scale = Some((head_dim as f64).powf(-0.5));
         let mut outputs = Vec::with_capacity(segments.len());
@@ -136,15 +177,7 @@ impl VisionBlock {
             outputs.push(attended.transpose(1, 2));
             start += length;
         }
-        let attended = Tensor::cat(&outputs, 1).reshape([n, -1]);
-        let hidden = xs + self.proj.forward(&attended);
-        let mlp = self.fc2.forward(
-            &self
-                .fc1
-                .forward(&self.norm2.forward(&hidden))
-                .gelu(self.approximate_gelu),
-        );
-        hidden + mlp
+        Tensor::cat(&outputs, 1).reshape([n, -1])
     }
 }
 
@@ -241,6 +274,17 @@ impl VisionTower {
     /// `pixel_values`: `[N, C·T_p·p·p]` patches as the processor emits them; `grids`: one
     /// `(t, h, w)` per image, in order. Returns merged tokens `[N / m², out_hidden_size]`.
     pub fn forward(&self, pixel_values: &Tensor, grids: &[GridThw]) -> Tensor {
+        self.forward_with(pixel_values, grids, None)
+    }
+
+    /// [`Self::forward`], recomputing the blocks in the backward pass when `recompute` is
+    /// given (activation checkpointing, one block at a time).
+    pub fn forward_with<'a>(
+        &'a self,
+        pixel_values: &Tensor,
+        grids: &[GridThw],
+        recompute: Option<&mut Recompute<'a>>,
+    ) -> Tensor {
         let device = pixel_values.device();
         let kind = self.patch_weight.kind();
         let weight = self.patch_weight.reshape([self.hidden_size, -1]);
@@ -259,9 +303,20 @@ impl VisionTower {
         hidden = hidden + positions.to_kind(kind);
 
         let (cos, sin) = self.rotary.cos_sin(&rows, &cols, device);
-        for block in &self.blocks {
-            hidden = block.forward(&hidden, &cos, &sin, &segments);
-        }
+        hidden = match recompute {
+            Some(recompute) => {
+                let blocks = &self.blocks;
+                recompute.blocks(&hidden, blocks.len(), move |i, hidden| {
+                    blocks[i].forward(hidden, &cos, &sin, &segments)
+                })
+            }
+            None => {
+                for block in &self.blocks {
+                    hidden = block.forward(&hidden, &cos, &sin, &segments);
+                }
+                hidden
+            }
+        };
         let merged = self
             .merger_norm
             .forward(&hidden)
@@ -302,6 +357,38 @@ impl VisionTower {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Frames of one size take the batched attention call; it must keep frames apart
+    /// exactly as attending to each frame alone does.
+    #[test]
+    fn frames_of_one_size_attend_only_within_themselves() {
+        tch::manual_seed(5);
+        let config = Qwen3_5Config::tiny();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let tower = VisionTower::new(vs.root() / "visual", &config);
+        let v = &config.vision_config;
+        let dim = v.in_channels * v.temporal_patch_size * v.patch_size * v.patch_size;
+        let grid: GridThw = [1, 4, 6];
+        let per_frame = grid.iter().product::<i64>();
+        let pixels = Tensor::randn([2 * per_frame, dim], (tch::Kind::Float, Device::Cpu));
+        let together = tower.forward(&pixels, &[grid, grid]);
+        let first = tower.forward(&pixels.narrow(0, 0, per_frame), &[grid]);
+        let second = tower.forward(&pixels.narrow(0, per_frame, per_frame), &[grid]);
+        let apart = Tensor::cat(&[first, second], 0);
+        let diff = (&together - &apart).abs().max().double_value(&[]);
+        assert!(diff < 1e-5, "batched frames differ from frames alone by {diff}");
+        // Frames of different sizes take the per-frame path and agree with it too.
+        let small: GridThw = [1, 2, 2];
+        let mixed_pixels = pixels.narrow(0, 0, per_frame + 4);
+        let mixed = tower.forward(&mixed_pixels, &[grid, small]);
+        let tail = tower.forward(&pixels.narrow(0, per_frame, 4), &[small]);
+        let diff = (mixed.narrow(0, 0, per_frame / 4) - apart.narrow(0, 0, per_frame / 4))
+            .abs()
+            .max()
+            .double_value(&[])
+            .max((mixed.narrow(0, per_frame / 4, 1) - tail).abs().max().double_value(&[]));
+        assert!(diff < 1e-5, "per-frame path differs by {diff}");
+    }
 
     #[test]
     fn merge_windows_group_2x2_patches() {

@@ -11,6 +11,7 @@ use super::ema::EmaTarget;
 use super::geometry::{GeometryProjector, geometry_loss};
 use super::world_predictor::{ActionEncoder, PredictionProjector, WorldPredictor, prediction_loss};
 use crate::error::ModelError;
+use crate::qwen3_5::checkpointing::{ActivationCheckpointing, Recompute};
 use crate::qwen3_5::{MultimodalBatch, Qwen3_5Config, Qwen3_5Model, is_ignored_checkpoint_tensor};
 use crate::weights::load_checkpoint_with_prefix;
 
@@ -72,7 +73,19 @@ pub fn encode_with_dynamics_tokens(
     tokens: &Tensor,
     batch: &MultimodalBatch,
 ) -> Result<PolicyContext, ModelError> {
-    let sequence = vlm.embed(batch)?;
+    encode_checkpointed(vlm, tokens, batch, ActivationCheckpointing::Off, None)
+}
+
+/// [`encode_with_dynamics_tokens`] with the activation checkpointing `mode` (its
+/// recomputations registered in `recompute`, which must be given unless `mode` is off).
+pub fn encode_checkpointed<'a>(
+    vlm: &'a Qwen3_5Model,
+    tokens: &Tensor,
+    batch: &MultimodalBatch,
+    mode: ActivationCheckpointing,
+    mut recompute: Option<&mut Recompute<'a>>,
+) -> Result<PolicyContext, ModelError> {
+    let sequence = vlm.embed_with(batch, recompute.as_deref_mut().filter(|_| mode.vision()))?;
     let (b, t, d) = sequence.embeds.size3()?;
     let nq = tokens.size()[0];
     let device = sequence.embeds.device();
@@ -90,9 +103,12 @@ pub fn encode_with_dynamics_tokens(
     let mask = sequence
         .padding_mask
         .map(|m| Tensor::cat(&[m, Tensor::ones([b, nq], (Kind::Int64, device))], 1));
-    let hidden = vlm
-        .language_model
-        .forward_embeds(&embeds, &positions, mask.as_ref());
+    let hidden = vlm.language_model.forward_embeds_with(
+        &embeds,
+        &positions,
+        mask.as_ref(),
+        recompute.filter(|_| mode.decoder()),
+    );
     Ok(PolicyContext {
         hidden,
         mask,
@@ -254,7 +270,25 @@ impl SgWamPolicy {
         batch: &TrainingBatch,
         targets: Option<&Tensor>,
     ) -> Result<Losses, ModelError> {
-        let context = self.encode(&batch.current)?;
+        self.losses_checkpointed(batch, targets, ActivationCheckpointing::Off, None)
+    }
+
+    /// [`Self::losses_with_targets`] with activation checkpointing: back-propagate the total
+    /// with [`Recompute::backward`] instead of `Tensor::backward`.
+    pub fn losses_checkpointed<'a>(
+        &'a self,
+        batch: &TrainingBatch,
+        targets: Option<&Tensor>,
+        mode: ActivationCheckpointing,
+        recompute: Option<&mut Recompute<'a>>,
+    ) -> Result<Losses, ModelError> {
+        let context = encode_checkpointed(
+            &self.vlm,
+            &self.dynamics_tokens,
+            &batch.current,
+            mode,
+            recompute,
+        )?;
         let act = self.action_expert.loss(
             &batch.actions,
             &batch.action_mask,
@@ -317,9 +351,10 @@ impl SgWamPolicy {
     }
 
     /// Applies the EMA rule after an optimizer step (no-op without a world model).
-    pub fn update_ema(&self) {
-        if let Some(ema) = &self.ema {
-            ema.update();
+    pub fn update_ema(&self) -> Result<(), crate::optim::OptimError> {
+        match &self.ema {
+            Some(ema) => ema.update(),
+            None => Ok(()),
         }
     }
 

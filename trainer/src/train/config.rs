@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+pub use crate::qwen3_5::checkpointing::ActivationCheckpointing;
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::RetentionPolicy;
@@ -101,6 +102,12 @@ pub struct LoopConfig {
     pub checkpoint_retention: RetentionPolicy,
     /// Compute precision of the policy and its EMA pathway.
     pub precision: Precision,
+    /// Batches read, preprocessed (resize, patches, tokens) and pinned ahead on a thread of
+    /// their own while the device trains; 0 prepares each batch on the training thread.
+    /// Either way the batches, their order and the resume cursor are the same.
+    pub prefetch_batches: usize,
+    /// Which activations the online forward keeps for the backward pass.
+    pub activation_checkpointing: ActivationCheckpointing,
 }
 
 /// How the policy computes.
@@ -126,6 +133,8 @@ impl Default for LoopConfig {
             max_nonfinite_steps: 10,
             checkpoint_retention: RetentionPolicy::default(),
             precision: Precision::Fp32,
+            prefetch_batches: 2,
+            activation_checkpointing: ActivationCheckpointing::Off,
         }
     }
 }

@@ -7,6 +7,7 @@ pub mod generated;
 pub mod grad_sync;
 pub mod metrics;
 pub mod phases;
+pub mod prefetch;
 pub mod store_source;
 pub mod trainer;
 

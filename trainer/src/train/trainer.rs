@@ -18,10 +18,12 @@ use super::generated::{GeneratedSource, GeneratedSourceConfig};
 use super::grad_sync::{GradientSync, SingleProcess};
 use super::metrics::{MetricsSink, StepMetrics};
 use super::phases::PhaseTimer;
+use super::prefetch::DataPipeline;
 use super::store_source::StoreSource;
 use crate::checkpoint::{Checkpoint, CheckpointWriter, apply_retention};
 use crate::optim::{AdamW, LrSchedule, ParamGroup, clip_grad_norm};
 use crate::preprocess::{ImageProcessorConfig, QwenTokenizer, smart_resize};
+use crate::qwen3_5::checkpointing::Recompute;
 use crate::sgwam::SgWamPolicy;
 use crate::sgwam::batch::{BatchBuilder, TrainingSample};
 use crate::sgwam::policy::{ACTION_EXPERT, DYNAMICS_TOKENS, VLM};
@@ -33,8 +35,9 @@ pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 pub const STATE_FILE: &str = "trainer_state.json";
 pub const CONFIG_FILE: &str = "config.json";
 
-/// A source of training samples whose position can be saved and restored exactly.
-pub trait SampleSource {
+/// A source of training samples whose position can be saved and restored exactly. `Send`,
+/// so that it can read ahead on the prefetch thread ([`super::prefetch`]).
+pub trait SampleSource: Send {
     fn next_batch(&mut self, batch_size: usize) -> anyhow::Result<Vec<TrainingSample>>;
     fn cursor(&self) -> serde_json::Value;
     fn restore(&mut self, cursor: &serde_json::Value) -> anyhow::Result<()>;
@@ -109,10 +112,8 @@ pub struct Trainer {
     pub policy: SgWamPolicy,
     pub optimizer: AdamW,
     schedule: LrSchedule,
-    builder: BatchBuilder,
-    source: Box<dyn SampleSource>,
+    data: DataPipeline,
     sync: Box<dyn GradientSync>,
-    device: Device,
     step: u64,
     skipped_steps: u64,
     last_metrics: Option<StepMetrics>,
@@ -156,6 +157,21 @@ impl Trainer {
             parameter_groups(&policy, &config),
             config.optim.adamw.clone(),
         )?;
+        // With bf16 parameters the EMA follows the optimizer's fp32 masters, not their
+        // roundings.
+        if config.train.precision == Precision::Bf16
+            && let Some(ema) = &mut policy.ema
+        {
+            let by_name: HashMap<&str, &Tensor> = optimizer
+                .param_names()
+                .into_iter()
+                .filter_map(|name| optimizer.master(name).map(|m| (name, m)))
+                .collect();
+            ema.follow_masters(|name| by_name.get(name).copied())
+                .map_err(|missing| {
+                    anyhow::anyhow!("the EMA pathway's {missing:?} have no fp32 master")
+                })?;
+        }
         let tokenizer = match &config.model.backbone.pretrained {
             Some(dir) => QwenTokenizer::from_file(&dir.join("tokenizer.json"))?,
             None => QwenTokenizer::byte_level(),
@@ -166,15 +182,20 @@ impl Trainer {
             image_token_id: policy.backbone.image_token_id,
             teacher_dim: config.model.geometry.teacher_dim,
         };
+        let data = DataPipeline::new(
+            source,
+            builder,
+            config.train.batch_size,
+            config.train.prefetch_batches,
+            device,
+        );
         Ok(Self {
             schedule: config.schedule(),
             config,
             policy,
             optimizer,
-            builder,
-            source,
+            data,
             sync,
-            device,
             step: 0,
             skipped_steps: 0,
             last_metrics: None,
@@ -199,8 +220,7 @@ impl Trainer {
         if let Some(timer) = &mut self.phases {
             timer.begin_step();
         }
-        let samples = self.source.next_batch(self.config.train.batch_size)?;
-        let batch = self.builder.build(&samples, self.device)?;
+        let (batch, samples) = self.data.next()?;
         self.optimizer
             .set_lr_factor(self.schedule.lr_factor(self.step))?;
         self.optimizer.zero_grad();
@@ -219,9 +239,16 @@ impl Trainer {
 
         let targets = self.policy.ema_targets(&batch)?;
         self.mark("ema_forward");
-        let losses = self.policy.losses_with_targets(&batch, targets.as_ref())?;
-        self.mark("online_forward");
-        losses.total.backward();
+        let mode = self.config.train.activation_checkpointing;
+        let mut recompute = Recompute::new();
+        let losses = self.policy.losses_checkpointed(
+            &batch,
+            targets.as_ref(),
+            mode,
+            Some(&mut recompute),
+        )?;
+        mark(&mut self.phases, "online_forward");
+        recompute.backward(&losses.total);
         self.mark("backward");
         let grads: Vec<Tensor> = self
             .optimizer
@@ -254,7 +281,7 @@ impl Trainer {
         } else {
             self.optimizer.step()?;
             self.mark("optimizer");
-            self.policy.update_ema();
+            self.policy.update_ema()?;
         }
         self.mark("ema_update");
         self.step += 1;
@@ -270,7 +297,7 @@ impl Trainer {
                 .group_lrs()
                 .into_iter()
                 .collect::<BTreeMap<_, _>>(),
-            samples_per_sec: samples.len() as f64 / started.elapsed().as_secs_f64(),
+            samples_per_sec: samples as f64 / started.elapsed().as_secs_f64(),
             skipped_steps: self.skipped_steps,
             skipped,
         };
@@ -279,9 +306,7 @@ impl Trainer {
     }
 
     fn mark(&mut self, phase: &'static str) {
-        if let Some(timer) = &mut self.phases {
-            timer.mark(phase);
-        }
+        mark(&mut self.phases, phase);
     }
 
     /// Trains until `train.total_steps` (or until `hooks` asks to stop), writing a
@@ -376,7 +401,7 @@ impl Trainer {
             &checkpoint.tensor_map(OPTIMIZER_FILE)?,
             state.optimizer_steps,
         )?;
-        self.source.restore(&state.data_cursor)?;
+        self.data.restore(&state.data_cursor)?;
         self.step = state.step;
         self.skipped_steps = state.skipped_steps;
         self.last_metrics = state.last_metrics;
@@ -389,7 +414,7 @@ impl Trainer {
             skipped_steps: self.skipped_steps,
             optimizer_steps: self.optimizer.step_count(),
             seed: self.config.train.seed,
-            data_cursor: self.source.cursor(),
+            data_cursor: self.data.cursor(),
             last_metrics: self.last_metrics.clone(),
         }
     }
@@ -531,7 +556,13 @@ pub fn parameter_groups(policy: &SgWamPolicy, config: &TrainConfig) -> Vec<Param
         .collect()
 }
 
-/// A well-mixed per-step seed; distinct ranks draw distinct noise.
+/// Ends `phase` of the step when the benchmark times phases.
+fn mark(phases: &mut Option<PhaseTimer>, phase: &'static str) {
+    if let Some(timer) = phases {
+        timer.mark(phase);
+    }
+}
+
 /// The value of metric `name` recorded in a checkpoint's trainer state (its last step's
 /// metrics); None when the file is missing or damaged or the metric was not logged.
 pub fn checkpoint_metric(dir: &Path, name: &str) -> Option<f64> {
@@ -544,6 +575,7 @@ pub fn checkpoint_metric(dir: &Path, name: &str) -> Option<f64> {
         .find_map(|(metric, value)| (metric == name).then_some(value))
 }
 
+/// A well-mixed per-step seed; distinct ranks draw distinct noise.
 fn step_seed(seed: i64, step: u64, rank: usize) -> i64 {
     let mut z = (seed as u64)
         ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15)
