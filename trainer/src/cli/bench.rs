@@ -6,7 +6,9 @@
 //! then `--steps` steps with the device synchronised at every phase boundary for the
 //! breakdown. Memory is the device's used memory (`cuMemGetInfo`, as nvidia-smi shows it:
 //! the caching allocator's reservation plus the CUDA context) after the timed steps; the
-//! caching allocator never returns memory, so it is the peak so far. FLOPs: see
+//! caching allocator never returns memory, so it is the peak so far. The allocator's own
+//! peaks (what `torch.cuda.max_memory_allocated` / `max_memory_reserved` report) restart
+//! with each configuration, so they compare checkpointing modes in one process. FLOPs: see
 //! `sgwam_trainer::train::flops`.
 
 #![allow(unsafe_code)]
@@ -19,8 +21,9 @@ use clap::Args;
 use serde_json::json;
 use tch::Device;
 
+use sgwam_trainer::aten_ext::{CudaMemoryStats, cuda_memory_stats};
 use sgwam_trainer::collective::{NcclCollective, NcclConfig, NcclUniqueId};
-use sgwam_trainer::train::config::{DataConfig, Precision};
+use sgwam_trainer::train::config::{ActivationCheckpointing, DataConfig, Precision};
 use sgwam_trainer::train::flops::step_flops;
 use sgwam_trainer::train::phases::{PHASES, PhaseTimer, synchronize};
 use sgwam_trainer::train::trainer::default_source;
@@ -50,6 +53,10 @@ pub struct BenchArgs {
     /// Dense bf16 peak of the card for MFU (H100 SXM: 989.4 TFLOP/s).
     #[arg(long, default_value_t = 989.4)]
     peak_tflops: f64,
+    /// Activation checkpointing modes to measure at every batch size (`off`, `decoder`,
+    /// `decoder_and_vision`).
+    #[arg(long, value_delimiter = ',', default_value = "off")]
+    checkpointing: Vec<String>,
     /// Steps of the one-rank NCCL check at the first batch size (0: skip).
     #[arg(long, default_value_t = 0)]
     nccl_check: u64,
@@ -90,8 +97,21 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         let batch = *args.batch.first().context("--batch is empty")?;
         lines.push(nccl_check(&config, batch, args.nccl_check, device)?);
     }
+    let modes = args
+        .checkpointing
+        .iter()
+        .map(|mode| {
+            serde_json::from_value::<ActivationCheckpointing>(json!(mode)).with_context(|| {
+                format!("--checkpointing: `{mode}` is not off, decoder or decoder_and_vision")
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     for &batch in &args.batch {
-        lines.push(measure(&config, batch, &args, device)?);
+        for &mode in &modes {
+            let mut config = config.clone();
+            config.train.activation_checkpointing = mode;
+            lines.push(measure(&config, batch, &args, device)?);
+        }
     }
     let text: String = lines.iter().map(|l| format!("{l}\n")).collect();
     print!("{text}");
@@ -110,6 +130,8 @@ fn measure(
     let mut config = config.clone();
     config.train.batch_size = batch;
     let mut trainer = Trainer::new(config.clone(), device)?;
+    // Peaks from here on: this configuration's model, optimizer state and steps.
+    let _ = allocator_stats(device, true);
     for _ in 0..args.warmup {
         trainer.train_step()?;
     }
@@ -122,6 +144,7 @@ fn measure(
     synchronize(device);
     let step_s = started.elapsed().as_secs_f64() / args.steps as f64;
     let memory_used = device_memory_used(device);
+    let allocator = allocator_stats(device, false);
 
     trainer.phases = Some(PhaseTimer::new(device));
     for _ in 0..args.steps {
@@ -152,7 +175,10 @@ fn measure(
         "gated_delta_net_flops_share": 3.0 * flops.gated_delta_net_forward / flops.step(),
         "achieved_tflops": achieved / 1e12,
         "mfu": achieved / (args.peak_tflops * 1e12),
+        "activation_checkpointing": config.train.activation_checkpointing,
+        "prefetch_batches": config.train.prefetch_batches,
         "device_memory_used_bytes": memory_used,
+        "allocator": allocator,
         "losses": losses,
     });
     print_table(&line);
@@ -161,14 +187,17 @@ fn measure(
 
 fn print_table(line: &serde_json::Value) {
     eprintln!(
-        "batch {}: {:.2} samples/s end to end ({:.1} ms/step); model step {:.1} ms, {:.1} TFLOP/s, MFU {:.1}%; memory {:.1} GiB",
+        "batch {} (checkpointing {}): {:.2} samples/s end to end ({:.1} ms/step); model step {:.1} ms, {:.1} TFLOP/s, MFU {:.1}%; memory {:.1} GiB used, peak allocated {:.1} GiB, peak reserved {:.1} GiB",
         line["batch"],
+        line["activation_checkpointing"],
         line["samples_per_s"].as_f64().unwrap_or(0.0),
         1e3 * line["step_s"].as_f64().unwrap_or(0.0),
         1e3 * line["model_step_s"].as_f64().unwrap_or(0.0),
         line["achieved_tflops"].as_f64().unwrap_or(0.0),
         100.0 * line["mfu"].as_f64().unwrap_or(0.0),
         line["device_memory_used_bytes"].as_f64().unwrap_or(0.0) / (1u64 << 30) as f64,
+        line["allocator"]["peak_allocated"].as_f64().unwrap_or(0.0) / (1u64 << 30) as f64,
+        line["allocator"]["peak_reserved"].as_f64().unwrap_or(0.0) / (1u64 << 30) as f64,
     );
     for phase in PHASES {
         eprintln!(
@@ -226,6 +255,14 @@ fn nccl_check(
             .unwrap_or(f64::NAN)
     );
     Ok(line)
+}
+
+/// The caching allocator's counters (None off CUDA), optionally restarting the peaks.
+fn allocator_stats(device: Device, reset_peak: bool) -> Option<CudaMemoryStats> {
+    let Device::Cuda(index) = device else {
+        return None;
+    };
+    cuda_memory_stats(index, reset_peak).ok()
 }
 
 /// Bytes in use on the device (total − free), or null off CUDA.
