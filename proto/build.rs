@@ -9,6 +9,7 @@ use prost::Message;
 const PROTO_FILES: &[&str] = &[
     "sgwam/v1/common.proto",
     "sgwam/v1/job.proto",
+    "sgwam/v1/policy.proto",
     "sgwam/v1/sweep.proto",
     "sgwam/v1/worker.proto",
 ];

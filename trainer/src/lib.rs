@@ -17,6 +17,7 @@ pub mod error;
 pub mod optim;
 pub mod preprocess;
 pub mod qwen3_5;
+pub mod serving;
 pub mod sgwam;
 pub mod train;
 pub mod vggt;

@@ -105,6 +105,39 @@ impl TabletopSim {
         self.observe()
     }
 
+    /// Moves every object by up to `magnitude` (table units) in x and y, keeping the layout
+    /// solvable as [`Self::reset`] does: the "object layout" perturbation of the evaluator.
+    /// Leaves the layout as it was when no clear one is found.
+    pub fn perturb_layout(&mut self, seed: u64, magnitude: f32) -> Observation {
+        let mut rng = Rng::new(derive_seed(&[seed, self.task.task_id as u64, 0x1A70]));
+        for _ in 0..500 {
+            let mut objects = self.world.objects.clone();
+            for object in &mut objects {
+                object.x = (object.x + rng.uniform(-magnitude, magnitude)).clamp(0.08, 0.92);
+                object.y = (object.y + rng.uniform(-magnitude, magnitude)).clamp(0.08, 0.92);
+            }
+            let goals = resolve_goals(&self.task.goals, &objects);
+            if layout_is_clear(&self.task, &objects, &goals) {
+                self.world.objects = objects;
+                self.goals = goals;
+                break;
+            }
+        }
+        self.observe()
+    }
+
+    /// Starts the gripper away from its usual pose, by up to `magnitude` in x, y and z and
+    /// `magnitude` radians of yaw: the "robot initial state" perturbation.
+    pub fn perturb_gripper_start(&mut self, seed: u64, magnitude: f32) -> Observation {
+        let mut rng = Rng::new(derive_seed(&[seed, self.task.task_id as u64, 0x6A1F]));
+        let gripper = &mut self.world.gripper;
+        gripper.x = (gripper.x + rng.uniform(-magnitude, magnitude)).clamp(0.05, 0.95);
+        gripper.y = (gripper.y + rng.uniform(-magnitude, magnitude)).clamp(0.05, 0.95);
+        gripper.z = (gripper.z + rng.uniform(-0.5 * magnitude, magnitude)).clamp(0.12, 0.4);
+        gripper.yaw += rng.uniform(-magnitude, magnitude);
+        self.observe()
+    }
+
     /// Applies one 7-D action (each component clipped to [-1, 1]).
     pub fn step(&mut self, action: &Action) -> StepOutcome {
         self.world.step(action);

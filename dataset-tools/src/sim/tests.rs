@@ -129,3 +129,42 @@ fn observations_have_the_configured_size_and_are_not_blank() {
         distinct.len()
     );
 }
+
+#[test]
+fn perturbed_layouts_and_gripper_starts_change_the_scene_and_stay_solvable() {
+    let config = SimConfig {
+        image_size: 32,
+        max_steps: 500,
+    };
+    let (mut solved, mut total) = (0, 0);
+    for suite in Suite::ALL {
+        for task_id in [0, 5] {
+            let plain = TabletopSim::new(config, suite.task(task_id), 3);
+            let mut sim = plain.clone();
+            sim.perturb_layout(7, 0.08);
+            sim.perturb_gripper_start(7, 0.1);
+            let moved = plain
+                .world()
+                .objects
+                .iter()
+                .zip(&sim.world().objects)
+                .any(|(a, b)| (a.x - b.x).abs() + (a.y - b.y).abs() > 1e-4);
+            assert!(moved, "{suite:?} {task_id}: the layout did not move");
+            assert_ne!(plain.state(), sim.state(), "the gripper start did not move");
+            assert!(!sim.success(), "a perturbation must not solve the task");
+            let mut expert = ScriptedExpert::new(3);
+            total += 1;
+            for _ in 0..500 {
+                let outcome = sim.step(&expert.act(&sim));
+                if outcome.success && expert.is_done() {
+                    solved += 1;
+                    break;
+                }
+            }
+        }
+    }
+    assert!(
+        solved * 10 >= total * 7,
+        "expert solved {solved}/{total} perturbed episodes"
+    );
+}

@@ -222,6 +222,20 @@ async fn connect_when_up(
     }
 }
 
+/// Runs `sgwam-policy <command> <args>` (next to this binary) in the foreground and fails
+/// with its exit status: `sgwam serve` and `sgwam eval` without linking libtorch here.
+pub fn run_policy_tool(command: &str, args: &[String]) -> anyhow::Result<()> {
+    let status = std::process::Command::new(sibling_binary("sgwam-policy")?)
+        .arg(command)
+        .args(args)
+        .status()
+        .context("starting sgwam-policy")?;
+    if !status.success() {
+        bail!("sgwam-policy {command} failed ({status})");
+    }
+    Ok(())
+}
+
 /// A binary of this workspace, next to the running `sgwam`.
 fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe()?;

@@ -109,6 +109,23 @@ enum Command {
         #[arg(long, default_value = "")]
         reason: String,
     },
+    /// Serve a checkpoint's deployed policy over gRPC (PolicyService): runs
+    /// `sgwam-policy serve`, which links libtorch (this client does not). `sgwam serve
+    /// --help` lists its options.
+    #[command(disable_help_flag = true)]
+    Serve {
+        /// The checkpoint and `sgwam-policy serve`'s options.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+    /// Closed-loop success rates of a checkpoint on the synthetic LIBERO-shaped suites:
+    /// runs `sgwam-policy eval`. `sgwam eval --help` lists its options.
+    #[command(disable_help_flag = true)]
+    Eval {
+        /// The checkpoint and `sgwam-policy eval`'s options.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Sweeps: many trials of one job over a search space, compared in one table.
     Sweep {
         #[command(subcommand)]
@@ -162,6 +179,11 @@ async fn main() -> ExitCode {
 }
 
 async fn run(cli: Cli) -> anyhow::Result<()> {
+    match &cli.command {
+        Command::Serve { args } => return sgwam_cli::demo::run_policy_tool("serve", args),
+        Command::Eval { args } => return sgwam_cli::demo::run_policy_tool("eval", args),
+        _ => {}
+    }
     if let Command::Demo {
         dir,
         workers,
@@ -216,6 +238,9 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Checkpoints { id } => commands::checkpoints(&mut client, &id).await,
         Command::Cancel { id, reason } => commands::cancel(&mut client, &id, &reason).await,
-        Command::Demo { .. } | Command::Sweep { .. } => unreachable!("handled above"),
+        Command::Demo { .. }
+        | Command::Sweep { .. }
+        | Command::Serve { .. }
+        | Command::Eval { .. } => unreachable!("handled above"),
     }
 }

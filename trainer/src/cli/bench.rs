@@ -159,6 +159,12 @@ fn measure(
         .map(|(_, s)| s)
         .sum();
     let achieved = flops.step() / model_s;
+    let gdn = gated_delta_net_time(
+        &config,
+        shape.batch,
+        shape.sequence + config.model.n_dynamics_tokens,
+        device,
+    )?;
     let line = json!({
         "bench": "sgwam_train_step",
         "device": format!("{device:?}"),
@@ -173,6 +179,8 @@ fn measure(
         "model_samples_per_s": batch as f64 / model_s,
         "flops_per_step": flops.step(),
         "gated_delta_net_flops_share": 3.0 * flops.gated_delta_net_forward / flops.step(),
+        "gated_delta_net_time": gdn,
+        "gated_delta_net_time_share": gdn["step_s"].as_f64().unwrap_or(0.0) / model_s,
         "achieved_tflops": achieved / 1e12,
         "mfu": achieved / (args.peak_tflops * 1e12),
         "activation_checkpointing": config.train.activation_checkpointing,
@@ -199,12 +207,71 @@ fn print_table(line: &serde_json::Value) {
         line["allocator"]["peak_allocated"].as_f64().unwrap_or(0.0) / (1u64 << 30) as f64,
         line["allocator"]["peak_reserved"].as_f64().unwrap_or(0.0) / (1u64 << 30) as f64,
     );
+    eprintln!(
+        "  Gated DeltaNet layers alone (online forward+backward and EMA forward): {:.1} ms, {:.1}% of the model step",
+        1e3 * line["gated_delta_net_time"]["step_s"]
+            .as_f64()
+            .unwrap_or(0.0),
+        100.0 * line["gated_delta_net_time_share"].as_f64().unwrap_or(0.0),
+    );
     for phase in PHASES {
         eprintln!(
             "  {phase:>14}: {:8.2} ms",
             1e3 * line["phases_s"][phase].as_f64().unwrap_or(0.0)
         );
     }
+}
+
+/// The time the step spends in its Gated DeltaNet layers, measured on one layer of the
+/// backbone's shape alone (random weights, the step's `[B, T, D]` in the training dtype):
+/// forward + backward (the online pass) plus a no-grad forward (the EMA pass), times the
+/// number of linear-attention layers. Isolated, so it counts kernels, not their overlap.
+fn gated_delta_net_time(
+    config: &TrainConfig,
+    batch: i64,
+    tokens: i64,
+    device: Device,
+) -> anyhow::Result<serde_json::Value> {
+    use sgwam_trainer::qwen3_5::config::LayerType;
+    use sgwam_trainer::qwen3_5::gated_delta_net::GatedDeltaNet;
+    use tch::{Kind, Tensor, nn};
+
+    let backbone = config.model.backbone_config()?;
+    let layers = backbone
+        .layer_types()
+        .iter()
+        .filter(|t| **t == LayerType::LinearAttention)
+        .count();
+    let kind = match config.train.precision {
+        Precision::Bf16 => Kind::BFloat16,
+        Precision::Fp32 => Kind::Float,
+    };
+    let mut vs = nn::VarStore::new(device);
+    let layer = GatedDeltaNet::new(vs.root() / "linear_attn", &backbone);
+    vs.set_kind(kind);
+    let width = backbone.text_config.hidden_size;
+    let x = Tensor::randn([batch, tokens, width], (kind, device)).set_requires_grad(true);
+    let time = |f: &dyn Fn()| {
+        f();
+        synchronize(device);
+        let repeats = 5;
+        let started = Instant::now();
+        for _ in 0..repeats {
+            f();
+        }
+        synchronize(device);
+        started.elapsed().as_secs_f64() / repeats as f64
+    };
+    let train = time(&|| layer.forward(&x, None).sum(Kind::Float).backward());
+    let ema = time(&|| {
+        let _ = tch::no_grad(|| layer.forward(&x, None));
+    });
+    Ok(json!({
+        "layers": layers,
+        "forward_backward_s_per_layer": train,
+        "no_grad_forward_s_per_layer": ema,
+        "step_s": layers as f64 * (train + ema),
+    }))
 }
 
 /// Losses of `steps` steps with no collective, again with none (run-to-run noise of the

@@ -4,13 +4,10 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
 use clap::Args;
 
-use sgwam_trainer::checkpoint::read_checkpoint;
+use sgwam_trainer::serving::policy_from_checkpoint;
 use sgwam_trainer::sgwam::SgWamPolicy;
-use sgwam_trainer::train::TrainConfig;
-use sgwam_trainer::train::trainer::{CONFIG_FILE, ONLINE_FILE, copy_into};
 
 #[derive(Debug, Args)]
 pub struct ExportArgs {
@@ -23,7 +20,7 @@ pub struct ExportArgs {
 }
 
 pub fn run(args: ExportArgs) -> anyhow::Result<()> {
-    let policy = policy_from_checkpoint(&args.checkpoint, tch::Device::Cpu)?;
+    let (policy, _, _) = policy_from_checkpoint(&args.checkpoint, tch::Device::Cpu)?;
     policy.export_deployed(&args.out)?;
     let parameters: i64 = policy
         .vs
@@ -37,23 +34,4 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         args.out.display()
     );
     Ok(())
-}
-
-/// The training-time policy of a checkpoint with its online parameters loaded.
-pub fn policy_from_checkpoint(
-    dir: &std::path::Path,
-    device: tch::Device,
-) -> anyhow::Result<SgWamPolicy> {
-    let checkpoint = read_checkpoint(dir)?;
-    let config: TrainConfig = serde_json::from_value(checkpoint.json(CONFIG_FILE)?)
-        .with_context(|| format!("{}: {CONFIG_FILE}", checkpoint.dir.display()))?;
-    // The checkpoint holds the VLM's weights: build without reading the original backbone.
-    let backbone = config.model.backbone_config()?;
-    let policy = SgWamPolicy::build(&config.model, backbone, device)?;
-    copy_into(
-        &policy.vs.variables(),
-        &checkpoint.tensor_map(ONLINE_FILE)?,
-        ONLINE_FILE,
-    )?;
-    Ok(policy)
 }

@@ -1,18 +1,13 @@
 //! `sgwam-trainer predict`: the deployed policy (online VLM, dynamics tokens, action
-//! expert) of a checkpoint on images and an instruction.
+//! expert) of a checkpoint on images and an instruction, through the same path the policy
+//! server answers with ([`sgwam_trainer::serving::ServedPolicy`]).
 
 use std::path::PathBuf;
 
 use clap::Args;
-use tch::Kind;
 
-use sgwam_trainer::preprocess::{
-    self, ImageProcessorConfig, PaddingSide, PromptSample, QwenTokenizer, RgbImage,
-};
-use sgwam_trainer::sgwam::SgWamPolicy;
-use sgwam_trainer::sgwam::policy::DEPLOYED_WEIGHTS;
-
-use super::export::policy_from_checkpoint;
+use sgwam_trainer::preprocess::RgbImage;
+use sgwam_trainer::serving::{PolicyInput, ServedPolicy};
 
 use super::parse_device;
 
@@ -30,48 +25,45 @@ pub struct PredictArgs {
     device: String,
     #[arg(long, default_value_t = 0)]
     seed: i64,
+    /// Where the training store is now, for its action statistics (default: the URL in the
+    /// checkpoint's config).
+    #[arg(long)]
+    store: Option<String>,
 }
 
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
-    // An exported policy directory, or a training checkpoint.
-    let policy = if args.checkpoint.join(DEPLOYED_WEIGHTS).exists() {
-        SgWamPolicy::load_deployed(&args.checkpoint, device)?
-    } else {
-        policy_from_checkpoint(&args.checkpoint, device)?
-    };
-    let tokenizer_file = args.checkpoint.join("tokenizer.json");
-    let tokenizer = match &policy.config.backbone.pretrained {
-        _ if tokenizer_file.exists() => QwenTokenizer::from_file(&tokenizer_file)?,
-        Some(dir) => QwenTokenizer::from_file(&dir.join("tokenizer.json"))?,
-        None => QwenTokenizer::byte_level(),
-    };
-    let dim = policy.config.action_expert.action_dim as usize;
+    let served = ServedPolicy::load(&args.checkpoint, device, args.store.as_deref())?;
     let images = args
         .images
         .iter()
-        .map(|p| RgbImage::open(p))
-        .collect::<Result<Vec<_>, _>>()?;
-    let batch = preprocess::build_batch(
-        &[PromptSample {
-            images: &images,
-            instruction: &args.text,
-        }],
-        &tokenizer,
-        &ImageProcessorConfig::default(),
-        PaddingSide::Left,
-    )?;
+        .map(|path| {
+            let image = RgbImage::open(path)?;
+            Ok(sgwam_dataset::RgbImage {
+                height: image.height as u32,
+                width: image.width as u32,
+                data: image.pixels,
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     tch::manual_seed(args.seed);
-    let actions = policy
-        .predict_actions(&batch)?
-        .to_kind(Kind::Float)
-        .to_device(tch::Device::Cpu);
-    let values = Vec::<f32>::try_from(actions.flatten(0, -1))?;
+    let chunk = served
+        .predict(&[PolicyInput {
+            images,
+            instruction: args.text.clone(),
+        }])?
+        .remove(0);
+    let units = if served.info.normalizer.is_some() {
+        "the dataset's units"
+    } else {
+        "normalised units"
+    };
     println!(
-        "action chunk ({} steps x {dim}, normalised units):",
-        values.len() / dim
+        "action chunk ({} steps x {}, {units}):",
+        chunk.len(),
+        served.action_dim()
     );
-    for (step, action) in values.chunks(dim).enumerate() {
+    for (step, action) in chunk.iter().enumerate() {
         let row: Vec<String> = action.iter().map(|v| format!("{v:+.4}")).collect();
         println!("  {step}: [{}]", row.join(", "));
     }

@@ -376,7 +376,10 @@ mod tests {
         let second = tower.forward(&pixels.narrow(0, per_frame, per_frame), &[grid]);
         let apart = Tensor::cat(&[first, second], 0);
         let diff = (&together - &apart).abs().max().double_value(&[]);
-        assert!(diff < 1e-5, "batched frames differ from frames alone by {diff}");
+        assert!(
+            diff < 1e-5,
+            "batched frames differ from frames alone by {diff}"
+        );
         // Frames of different sizes take the per-frame path and agree with it too.
         let small: GridThw = [1, 2, 2];
         let mixed_pixels = pixels.narrow(0, 0, per_frame + 4);
@@ -386,7 +389,12 @@ mod tests {
             .abs()
             .max()
             .double_value(&[])
-            .max((mixed.narrow(0, per_frame / 4, 1) - tail).abs().max().double_value(&[]));
+            .max(
+                (mixed.narrow(0, per_frame / 4, 1) - tail)
+                    .abs()
+                    .max()
+                    .double_value(&[]),
+            );
         assert!(diff < 1e-5, "per-frame path differs by {diff}");
     }
 

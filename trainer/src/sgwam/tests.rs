@@ -326,7 +326,11 @@ fn gradients_of_total(
             continue;
         }
         let grad = t.grad();
-        let grad = if grad.defined() { grad.copy() } else { t.zeros_like() };
+        let grad = if grad.defined() {
+            grad.copy()
+        } else {
+            t.zeros_like()
+        };
         named.push((name, grad));
     }
     named
@@ -343,14 +347,21 @@ fn activation_checkpointing_gives_the_gradients_of_the_plain_backward() {
         .iter()
         .filter(|(_, g)| g.abs().sum(Kind::Float).double_value(&[]) > 0.0)
         .count();
-    assert!(reached > plain.len() / 2, "only {reached} of {} got gradient", plain.len());
+    assert!(
+        reached > plain.len() / 2,
+        "only {reached} of {} got gradient",
+        plain.len()
+    );
     for mode in [Mode::Decoder, Mode::DecoderAndVision] {
         let checkpointed = gradients_of_total(&policy, &batch, mode);
         assert_eq!(checkpointed.len(), plain.len());
         for ((name, a), (_, b)) in plain.iter().zip(&checkpointed) {
             let scale = a.abs().max().double_value(&[]).max(1e-12);
             let diff = (a - b).abs().max().double_value(&[]);
-            assert!(diff <= 1e-5 * scale.max(1.0), "{mode:?}: `{name}` differs by {diff}");
+            assert!(
+                diff <= 1e-5 * scale.max(1.0),
+                "{mode:?}: `{name}` differs by {diff}"
+            );
         }
     }
 }

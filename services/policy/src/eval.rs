@@ -1,0 +1,449 @@
+//! Closed-loop evaluation on the synthetic tabletop simulator, in the shape of LIBERO's
+//! protocol: suites of 10 tasks, N episodes per task from held-out layout seeds, the
+//! policy's chunk executed `replan_steps` actions at a time, success when every goal holds
+//! within the step limit. The perturbation suite repeats the four suites under one of seven
+//! LIBERO-Plus-style perturbations per episode.
+//!
+//! All episodes of one task run in lockstep, so one batched forward pass serves them all.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use serde::Serialize;
+use sgwam_dataset::rng::{Rng, derive_seed};
+use sgwam_dataset::sim::{Observation, SimConfig, Suite, TASKS_PER_SUITE, TabletopSim};
+use sgwam_dataset::{ImageSize, RgbImage};
+use sgwam_trainer::serving::PolicyInput;
+
+use crate::perturb::Perturbation;
+
+/// Anything that answers observations with action chunks (a local policy, a server).
+pub trait ChunkPolicy {
+    fn chunks(&mut self, inputs: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>>;
+}
+
+impl ChunkPolicy for sgwam_trainer::serving::ServedPolicy {
+    fn chunks(&mut self, inputs: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
+        tch::no_grad(|| self.predict(inputs))
+    }
+}
+
+/// What to evaluate.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalConfig {
+    pub suites: Vec<Suite>,
+    /// Under each perturbation in turn, every suite again (empty: nominal only).
+    pub perturbations: Vec<Perturbation>,
+    pub tasks_per_suite: u32,
+    pub episodes_per_task: u32,
+    /// Actions of each chunk executed before asking again (openpi's LIBERO client: 5).
+    pub replan_steps: usize,
+    pub max_steps: u32,
+    /// Camera image side the simulator renders (the policy resizes as it was trained).
+    pub image_size: u32,
+    /// Seeds of the evaluation layouts, disjoint from the synthetic store's.
+    pub seed: u64,
+    /// Main-view image strips of the first episode of each task are written here.
+    pub strips: Option<PathBuf>,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            suites: Suite::ALL.to_vec(),
+            perturbations: Vec::new(),
+            tasks_per_suite: TASKS_PER_SUITE,
+            episodes_per_task: 5,
+            replan_steps: 5,
+            max_steps: 400,
+            image_size: 128,
+            seed: 1_000_003,
+            strips: None,
+        }
+    }
+}
+
+/// One episode's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeResult {
+    pub suite: String,
+    pub perturbation: String,
+    pub task_id: u32,
+    pub episode: u32,
+    pub success: bool,
+    pub steps: u32,
+}
+
+/// Successes over episodes with the Wilson score interval (95 %).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Rate {
+    pub successes: u32,
+    pub episodes: u32,
+    pub rate: f64,
+    pub low: f64,
+    pub high: f64,
+}
+
+impl Rate {
+    pub fn new(successes: u32, episodes: u32) -> Self {
+        let (low, high) = wilson_interval(successes, episodes, 1.959_964);
+        Self {
+            successes,
+            episodes,
+            rate: if episodes == 0 {
+                0.0
+            } else {
+                successes as f64 / episodes as f64
+            },
+            low,
+            high,
+        }
+    }
+}
+
+/// The Wilson score interval of `k` successes in `n` trials at `z` standard deviations.
+pub fn wilson_interval(k: u32, n: u32, z: f64) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (k, n) = (k as f64, n as f64);
+    let p = k / n;
+    let z2 = z * z;
+    let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
+    let half = z / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+/// Every episode, and the rates per (perturbation, suite).
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub config: EvalConfig,
+    pub episodes: Vec<EpisodeResult>,
+    /// `(perturbation, suite, rate)`; perturbation "none" is the nominal suites.
+    pub rates: Vec<(String, String, Rate)>,
+}
+
+impl EvalReport {
+    fn from_episodes(config: EvalConfig, episodes: Vec<EpisodeResult>) -> Self {
+        let mut keys: Vec<(String, String)> = Vec::new();
+        for e in &episodes {
+            let key = (e.perturbation.clone(), e.suite.clone());
+            if !keys.contains(&key) {
+                keys.push(key);
+            }
+        }
+        let rate_of = |filter: &dyn Fn(&EpisodeResult) -> bool| {
+            let chosen: Vec<&EpisodeResult> = episodes.iter().filter(|e| filter(e)).collect();
+            Rate::new(
+                chosen.iter().filter(|e| e.success).count() as u32,
+                chosen.len() as u32,
+            )
+        };
+        let mut rates: Vec<(String, String, Rate)> = keys
+            .iter()
+            .map(|(p, s)| {
+                let rate = rate_of(&|e| &e.perturbation == p && &e.suite == s);
+                (p.clone(), s.clone(), rate)
+            })
+            .collect();
+        let mut perturbations: Vec<String> = keys.iter().map(|(p, _)| p.clone()).collect();
+        perturbations.dedup();
+        for p in perturbations {
+            let rate = rate_of(&|e| e.perturbation == p);
+            rates.push((p, "all".into(), rate));
+        }
+        Self {
+            config,
+            episodes,
+            rates,
+        }
+    }
+
+    /// The rates as a Markdown table, one row per perturbation, one column per suite.
+    pub fn table(&self) -> String {
+        let mut suites: Vec<&str> = Vec::new();
+        let mut rows: Vec<&str> = Vec::new();
+        for (p, s, _) in &self.rates {
+            if !suites.contains(&s.as_str()) {
+                suites.push(s);
+            }
+            if !rows.contains(&p.as_str()) {
+                rows.push(p);
+            }
+        }
+        let mut out = format!("| perturbation | {} |\n", suites.join(" | "));
+        out += &format!("|---|{}\n", "---|".repeat(suites.len()));
+        for row in rows {
+            let cells: Vec<String> = suites
+                .iter()
+                .map(|suite| {
+                    self.rates
+                        .iter()
+                        .find(|(p, s, _)| p == row && s == suite)
+                        .map_or("-".into(), |(_, _, r)| {
+                            format!(
+                                "{:.1}% [{:.1}, {:.1}] (n={})",
+                                100.0 * r.rate,
+                                100.0 * r.low,
+                                100.0 * r.high,
+                                r.episodes
+                            )
+                        })
+                })
+                .collect();
+            out += &format!("| {row} | {} |\n", cells.join(" | "));
+        }
+        out
+    }
+}
+
+/// Runs every configured episode against `policy`; `progress` is told after each task.
+pub fn evaluate(
+    policy: &mut dyn ChunkPolicy,
+    config: &EvalConfig,
+    mut progress: impl FnMut(&str),
+) -> anyhow::Result<EvalReport> {
+    let mut episodes = Vec::new();
+    let mut conditions: Vec<Option<Perturbation>> = vec![None];
+    conditions.extend(config.perturbations.iter().copied().map(Some));
+    for perturbation in conditions {
+        for &suite in &config.suites {
+            for task_id in 0..config.tasks_per_suite.min(TASKS_PER_SUITE) {
+                let results = run_task(policy, config, suite, task_id, perturbation)
+                    .with_context(|| format!("{} task {task_id}", suite.name()))?;
+                episodes.extend(results);
+                progress(&format!(
+                    "{} / {} / task {task_id}",
+                    perturbation.map_or("none", Perturbation::name),
+                    suite.name()
+                ));
+            }
+        }
+    }
+    Ok(EvalReport::from_episodes(config.clone(), episodes))
+}
+
+/// The episodes of one task, in lockstep.
+fn run_task(
+    policy: &mut dyn ChunkPolicy,
+    config: &EvalConfig,
+    suite: Suite,
+    task_id: u32,
+    perturbation: Option<Perturbation>,
+) -> anyhow::Result<Vec<EpisodeResult>> {
+    let sim_config = SimConfig {
+        image_size: config.image_size,
+        max_steps: config.max_steps,
+    };
+    let label = perturbation.map_or("none", Perturbation::name);
+    let mut envs: Vec<Episode> = (0..config.episodes_per_task)
+        .map(|episode| {
+            let seed = derive_seed(&[config.seed, suite as u64, task_id as u64, episode as u64]);
+            Episode::new(sim_config, suite, task_id, seed, perturbation)
+        })
+        .collect();
+    let mut strip = config.strips.as_ref().map(|_| Vec::new());
+    let mut queries = 0usize;
+    while envs.iter().any(|e| e.outcome.is_none()) {
+        let active: Vec<usize> = (0..envs.len())
+            .filter(|&i| envs[i].outcome.is_none())
+            .collect();
+        let inputs: Vec<PolicyInput> = active.iter().map(|&i| envs[i].input()).collect();
+        // The strip shows what the policy saw (perturbations included) every few queries.
+        if let (Some(strip), Some(0)) = (strip.as_mut(), active.first()) {
+            if queries % STRIP_EVERY_QUERIES == 0 && strip.len() < STRIP_FRAMES {
+                strip.push(inputs[0].images[0].clone());
+            }
+        }
+        queries += 1;
+        let chunks = policy.chunks(&inputs)?;
+        anyhow::ensure!(
+            chunks.len() == inputs.len(),
+            "the policy answered {} of {} observations",
+            chunks.len(),
+            inputs.len()
+        );
+        for (&i, chunk) in active.iter().zip(&chunks) {
+            anyhow::ensure!(
+                !chunk.is_empty(),
+                "the policy returned an empty action chunk"
+            );
+            for action in chunk.iter().take(config.replan_steps) {
+                let action: [f32; 7] = action.as_slice().try_into().with_context(|| {
+                    format!("the policy's actions have {} values, not 7", action.len())
+                })?;
+                envs[i].step(&action);
+                if envs[i].outcome.is_some() {
+                    break;
+                }
+            }
+        }
+    }
+    if let (Some(dir), Some(frames)) = (&config.strips, strip) {
+        let name = format!("{label}-{}-task{task_id:02}-ep0.png", suite.name());
+        write_strip(&dir.join(name), &frames)?;
+    }
+    Ok(envs
+        .into_iter()
+        .enumerate()
+        .map(|(episode, env)| {
+            let (success, steps) = env.outcome.expect("every episode ended");
+            EpisodeResult {
+                suite: suite.name().into(),
+                perturbation: label.into(),
+                task_id,
+                episode: episode as u32,
+                success,
+                steps,
+            }
+        })
+        .collect())
+}
+
+/// One simulated episode and its perturbation.
+struct Episode {
+    sim: TabletopSim,
+    observation: Observation,
+    instruction: String,
+    perturbation: Option<Perturbation>,
+    seed: u64,
+    rng: Rng,
+    outcome: Option<(bool, u32)>,
+}
+
+impl Episode {
+    fn new(
+        config: SimConfig,
+        suite: Suite,
+        task_id: u32,
+        seed: u64,
+        perturbation: Option<Perturbation>,
+    ) -> Self {
+        let mut sim = TabletopSim::new(config, suite.task(task_id), seed);
+        let mut observation = sim.observe();
+        if let Some(p) = perturbation {
+            observation = p.prepare(&mut sim, seed);
+        }
+        let instruction = match perturbation {
+            Some(p) => p.instruction(sim.instruction(), seed),
+            None => sim.instruction().to_string(),
+        };
+        Self {
+            sim,
+            observation,
+            instruction,
+            perturbation,
+            seed,
+            rng: Rng::new(derive_seed(&[seed, 0x5E05])),
+            outcome: None,
+        }
+    }
+
+    /// What the policy sees now (camera perturbations applied).
+    fn input(&mut self) -> PolicyInput {
+        let (mut main, mut wrist) = (
+            self.observation.main.clone(),
+            self.observation.wrist.clone(),
+        );
+        if let Some(p) = self.perturbation {
+            p.apply_to_views(&mut main, &mut wrist, self.seed, &mut self.rng);
+        }
+        PolicyInput {
+            images: vec![main, wrist],
+            instruction: self.instruction.clone(),
+        }
+    }
+
+    fn step(&mut self, action: &[f32; 7]) {
+        let outcome = self.sim.step(action);
+        if outcome.done {
+            self.outcome = Some((outcome.success, outcome.steps));
+        } else {
+            self.observation = self.sim.observe();
+        }
+    }
+}
+
+/// The strip: the main view the policy was given at every 4th query, at most 12 frames.
+const STRIP_FRAMES: usize = 12;
+const STRIP_EVERY_QUERIES: usize = 4;
+
+/// Writes frames side by side as one PNG.
+fn write_strip(path: &Path, frames: &[RgbImage]) -> anyhow::Result<()> {
+    let Some(first) = frames.first() else {
+        return Ok(());
+    };
+    let (w, h) = (first.width, first.height);
+    let mut strip = RgbImage::new(ImageSize {
+        width: w * frames.len() as u32,
+        height: h,
+    });
+    for (i, frame) in frames.iter().enumerate() {
+        for y in 0..h.min(frame.height) {
+            for x in 0..w.min(frame.width) {
+                strip.set_pixel(i as u32 * w + x, y, frame.pixel(x, y));
+            }
+        }
+    }
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    image::save_buffer(
+        path,
+        &strip.data,
+        strip.width,
+        strip.height,
+        image::ExtendedColorType::Rgb8,
+    )
+    .with_context(|| format!("writing {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_intervals_match_known_values() {
+        // 8 of 10 at 95 %: [0.490, 0.943] (Wilson 1927; standard tables).
+        let (low, high) = wilson_interval(8, 10, 1.959_964);
+        assert!(
+            (low - 0.4902).abs() < 1e-3 && (high - 0.9433).abs() < 1e-3,
+            "{low} {high}"
+        );
+        let (low, high) = wilson_interval(0, 5, 1.959_964);
+        assert!(low.abs() < 1e-12, "{low}");
+        assert!((high - 0.4345).abs() < 1e-3, "{high}");
+        assert_eq!(wilson_interval(0, 0, 1.96), (0.0, 1.0));
+    }
+
+    #[test]
+    fn a_still_policy_never_succeeds_and_rates_are_tabulated() {
+        struct Still;
+        impl ChunkPolicy for Still {
+            fn chunks(&mut self, inputs: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
+                Ok(inputs.iter().map(|_| vec![vec![0.0; 7]; 8]).collect())
+            }
+        }
+        let config = EvalConfig {
+            suites: vec![Suite::Spatial, Suite::Goal],
+            perturbations: vec![Perturbation::Lighting],
+            tasks_per_suite: 2,
+            episodes_per_task: 2,
+            max_steps: 30,
+            image_size: 32,
+            ..EvalConfig::default()
+        };
+        let report = evaluate(&mut Still, &config, |_| {}).unwrap();
+        assert_eq!(report.episodes.len(), 2 * 2 * 2 * 2);
+        assert!(report.episodes.iter().all(|e| !e.success && e.steps == 30));
+        let all = report
+            .rates
+            .iter()
+            .find(|(p, s, _)| p == "none" && s == "all")
+            .unwrap();
+        assert_eq!(all.2, Rate::new(0, 8));
+        let table = report.table();
+        assert!(table.contains("| lighting |"), "{table}");
+        assert!(table.contains("0.0% [0.0, 32.4] (n=8)"), "{table}");
+    }
+}

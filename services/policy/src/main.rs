@@ -1,0 +1,230 @@
+//! `sgwam-policy`: serve a checkpoint's deployed policy over gRPC, or evaluate it closed-loop
+//! on the synthetic simulator. `sgwam serve` and `sgwam eval` run this binary.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use sgwam_dataset::sim::Suite;
+use sgwam_policy::batcher::{self, BatchingConfig};
+use sgwam_policy::eval::{EvalConfig, evaluate};
+use sgwam_policy::perturb::Perturbation;
+use sgwam_policy::service::{PolicyDescription, PolicyServiceImpl, serve};
+use sgwam_trainer::serving::ServedPolicy;
+
+#[derive(Debug, Parser)]
+#[command(name = "sgwam-policy", about = "Serve or evaluate an SG-WAM policy")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Serve PolicyService (Infer, GetPolicyInfo) for a checkpoint or exported policy.
+    Serve(ServeArgs),
+    /// Closed-loop success rates on the synthetic LIBERO-shaped suites.
+    Eval(EvalArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct PolicyArgs {
+    /// A training checkpoint (`.../checkpoints/step-NNNNNNNN`) or an exported policy.
+    checkpoint: PathBuf,
+    /// `cpu`, `cuda`, `cuda:N` or `auto`.
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// Where the training store is now, for its action statistics (default: the URL in the
+    /// checkpoint's config).
+    #[arg(long)]
+    store: Option<String>,
+    /// libtorch seed of the flow-matching noise.
+    #[arg(long, default_value_t = 0)]
+    seed: i64,
+}
+
+#[derive(Debug, clap::Args)]
+struct ServeArgs {
+    #[command(flatten)]
+    policy: PolicyArgs,
+    #[arg(long, default_value = "127.0.0.1:50061")]
+    listen: String,
+    /// Most requests answered by one forward pass.
+    #[arg(long, default_value_t = 16)]
+    max_batch: usize,
+    /// How long a request waits for others to share its forward pass, milliseconds.
+    #[arg(long, default_value_t = 5)]
+    batch_window_ms: u64,
+}
+
+#[derive(Debug, clap::Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    policy: PolicyArgs,
+    /// Suites: spatial, object, goal, long (comma-separated).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "spatial,object,goal,long"
+    )]
+    suite: Vec<String>,
+    /// Perturbation kinds to repeat the suites under: `all`, `none`, or a list of camera,
+    /// robot_init, language, lighting, background, noise, layout.
+    #[arg(long, value_delimiter = ',', default_value = "none")]
+    perturbations: Vec<String>,
+    #[arg(long, default_value_t = 5)]
+    episodes_per_task: u32,
+    #[arg(long, default_value_t = 10)]
+    tasks_per_suite: u32,
+    #[arg(long, default_value_t = 5)]
+    replan_steps: usize,
+    #[arg(long, default_value_t = 400)]
+    max_steps: u32,
+    /// Side of the simulator's camera images.
+    #[arg(long, default_value_t = 128)]
+    image_size: u32,
+    /// Seed of the evaluation layouts.
+    #[arg(long, default_value_t = 1_000_003)]
+    layout_seed: u64,
+    /// Evaluate the checkpoint's architecture with random weights instead (sanity floor).
+    #[arg(long)]
+    random_weights: bool,
+    /// Writes eval.json, eval.md and rollout strips (strips/*.png) here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Serve(args) => run_serve(args),
+        Command::Eval(args) => run_eval(args),
+    }
+}
+
+fn load(args: &PolicyArgs, random_weights: bool) -> anyhow::Result<ServedPolicy> {
+    let device = sgwam_trainer::parse_device(&args.device).map_err(anyhow::Error::msg)?;
+    tch::manual_seed(args.seed);
+    let policy = if random_weights {
+        ServedPolicy::random_like(&args.checkpoint, device, args.store.as_deref())?
+    } else {
+        ServedPolicy::load(&args.checkpoint, device, args.store.as_deref())?
+    };
+    Ok(policy)
+}
+
+fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.max_batch > 0, "--max-batch must be at least 1");
+    let policy = load(&args.policy, false)?;
+    let description = PolicyDescription {
+        checkpoint: policy.info.source.display().to_string(),
+        step: policy.info.step,
+        horizon: policy.horizon() as u32,
+        action_dim: policy.action_dim() as u32,
+        integration_steps: policy.integration_steps() as u32,
+        device: format!("{:?}", policy.policy.dynamics_tokens.device()),
+    };
+    let runtime = tokio::runtime::Runtime::new()?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(&args.listen)
+            .await
+            .with_context(|| format!("--listen {}", args.listen))?;
+        let address = listener.local_addr()?;
+        let (handle, _thread) = batcher::spawn(
+            policy,
+            BatchingConfig {
+                max_batch: args.max_batch,
+                window: Duration::from_millis(args.batch_window_ms),
+            },
+        );
+        // One line a script or test can wait for.
+        println!(
+            "serving {} (step {}) on {address}",
+            description.checkpoint, description.step
+        );
+        let service = PolicyServiceImpl::new(handle, description);
+        serve(service, listener, async {
+            let _ = tokio::signal::ctrl_c().await;
+        })
+        .await
+    })
+}
+
+fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
+    let suites = args
+        .suite
+        .iter()
+        .map(|s| {
+            s.parse::<Suite>()
+                .map_err(|e| anyhow::anyhow!("--suite: {e}"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let perturbations = match args.perturbations.as_slice() {
+        [one] if one == "none" => Vec::new(),
+        [one] if one == "all" => Perturbation::ALL.to_vec(),
+        names => names
+            .iter()
+            .map(|n| Perturbation::parse(n).context("--perturbations"))
+            .collect::<anyhow::Result<Vec<_>>>()?,
+    };
+    anyhow::ensure!(args.replan_steps > 0, "--replan-steps must be at least 1");
+    anyhow::ensure!(
+        args.episodes_per_task > 0,
+        "--episodes-per-task must be at least 1"
+    );
+    let mut policy = load(&args.policy, args.random_weights)?;
+    let config = EvalConfig {
+        suites,
+        perturbations,
+        tasks_per_suite: args.tasks_per_suite,
+        episodes_per_task: args.episodes_per_task,
+        replan_steps: args.replan_steps,
+        max_steps: args.max_steps,
+        image_size: args.image_size,
+        seed: args.layout_seed,
+        strips: args.out.as_ref().map(|d| d.join("strips")),
+    };
+    let tasks = (1 + config.perturbations.len())
+        * config.suites.len()
+        * config
+            .tasks_per_suite
+            .min(sgwam_dataset::sim::TASKS_PER_SUITE) as usize;
+    let bar = ProgressBar::new(tasks as u64).with_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} tasks {msg} [{elapsed_precise}]")
+            .expect("a valid template"),
+    );
+    let report = evaluate(&mut policy, &config, |done| {
+        bar.set_message(done.to_string());
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    let weights = if args.random_weights {
+        "random weights"
+    } else {
+        "trained weights"
+    };
+    let table = report.table();
+    println!(
+        "{} (step {}, {weights}), {} episodes per task:\n{table}",
+        args.policy.checkpoint.display(),
+        policy.info.step,
+        config.episodes_per_task
+    );
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(
+            dir.join("eval.json"),
+            serde_json::to_string_pretty(&report)?,
+        )?;
+        std::fs::write(dir.join("eval.md"), &table)?;
+    }
+    Ok(())
+}

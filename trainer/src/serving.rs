@@ -1,0 +1,273 @@
+//! The deployed policy as a service uses it: loaded from a training checkpoint or an exported
+//! policy directory, fed camera images and an instruction exactly as training fed them
+//! (the store's image size, the same processor and tokenizer, left padding), answering with
+//! action chunks in the dataset's own units (the store's normalisation undone).
+//!
+//! `sgwam-trainer predict`, the policy server and the closed-loop evaluator all go through
+//! [`ServedPolicy::predict`], so what is evaluated is what is served.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use sgwam_dataset::{ImageSize, Normalizer, StoreReader};
+use tch::{Device, Kind};
+
+use crate::checkpoint::read_checkpoint;
+use crate::preprocess::{
+    self, ImageProcessorConfig, PaddingSide, PromptSample, QwenTokenizer, RgbImage,
+};
+use crate::sgwam::SgWamPolicy;
+use crate::sgwam::policy::DEPLOYED_WEIGHTS;
+use crate::train::TrainConfig;
+use crate::train::config::DataConfig;
+use crate::train::trainer::{CONFIG_FILE, ONLINE_FILE, copy_into};
+
+/// Camera views per request: the main view, then the wrist view (the order of training).
+pub const VIEWS: usize = 2;
+
+/// One observation to act on.
+#[derive(Debug, Clone)]
+pub struct PolicyInput {
+    /// Main view, then wrist view, RGB of any size.
+    pub images: Vec<sgwam_dataset::RgbImage>,
+    pub instruction: String,
+}
+
+/// Where the served policy came from, and how it maps its outputs back to actions.
+#[derive(Debug, Clone)]
+pub struct ServedPolicyInfo {
+    pub source: PathBuf,
+    /// Optimizer step of the checkpoint (0 for an exported directory).
+    pub step: u64,
+    /// Square side both views are resized to before the processor; `None` keeps them as
+    /// they come (the generated source and exported policies without a store).
+    pub image_size: Option<u32>,
+    /// Undoes the store's action normalisation; `None` answers in normalised units.
+    pub normalizer: Option<Normalizer>,
+}
+
+/// A deployed policy ready to answer observations.
+pub struct ServedPolicy {
+    pub policy: SgWamPolicy,
+    pub info: ServedPolicyInfo,
+    tokenizer: QwenTokenizer,
+    image_config: ImageProcessorConfig,
+}
+
+/// The training-time policy of a checkpoint with its online parameters loaded, its config
+/// and its step.
+pub fn policy_from_checkpoint(
+    dir: &Path,
+    device: Device,
+) -> anyhow::Result<(SgWamPolicy, TrainConfig, u64)> {
+    checkpoint_policy(dir, device, true)
+}
+
+/// [`policy_from_checkpoint`], or with `load_weights` false the same architecture with
+/// fresh random weights (the evaluator's sanity floor).
+fn checkpoint_policy(
+    dir: &Path,
+    device: Device,
+    load_weights: bool,
+) -> anyhow::Result<(SgWamPolicy, TrainConfig, u64)> {
+    let checkpoint = read_checkpoint(dir)?;
+    let config: TrainConfig = serde_json::from_value(checkpoint.json(CONFIG_FILE)?)
+        .with_context(|| format!("{}: {CONFIG_FILE}", checkpoint.dir.display()))?;
+    // The checkpoint holds the VLM's weights: build without reading the original backbone.
+    let backbone = config.model.backbone_config()?;
+    let policy = SgWamPolicy::build(&config.model, backbone, device)?;
+    if load_weights {
+        copy_into(
+            &policy.vs.variables(),
+            &checkpoint.tensor_map(ONLINE_FILE)?,
+            ONLINE_FILE,
+        )?;
+    }
+    Ok((policy, config, checkpoint.step))
+}
+
+impl ServedPolicy {
+    /// Loads `dir`: an exported policy (`policy.safetensors`) or a training checkpoint. For a
+    /// checkpoint trained on a store, the image size and the action normalisation come from
+    /// its config and the store's statistics (`store_url` overrides where the store is now).
+    pub fn load(dir: &Path, device: Device, store_url: Option<&str>) -> anyhow::Result<Self> {
+        Self::load_with(dir, device, store_url, true)
+    }
+
+    /// A policy of the checkpoint's architecture, preprocessing and action units with random
+    /// weights (from the current libtorch seed): the floor a trained policy must clear.
+    pub fn random_like(
+        dir: &Path,
+        device: Device,
+        store_url: Option<&str>,
+    ) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            !dir.join(DEPLOYED_WEIGHTS).exists(),
+            "{}: random weights need a training checkpoint (its config), not an exported policy",
+            dir.display()
+        );
+        Self::load_with(dir, device, store_url, false)
+    }
+
+    fn load_with(
+        dir: &Path,
+        device: Device,
+        store_url: Option<&str>,
+        load_weights: bool,
+    ) -> anyhow::Result<Self> {
+        let (policy, info) = if dir.join(DEPLOYED_WEIGHTS).exists() {
+            let policy = SgWamPolicy::load_deployed(dir, device)?;
+            let normalizer = store_url
+                .map(|url| store_normalizer(url, Default::default()))
+                .transpose()?;
+            let info = ServedPolicyInfo {
+                source: dir.to_path_buf(),
+                step: 0,
+                image_size: None,
+                normalizer,
+            };
+            (policy, info)
+        } else {
+            let (policy, config, step) = checkpoint_policy(dir, device, load_weights)?;
+            let (image_size, normalizer) = match config.data {
+                DataConfig::Store {
+                    url,
+                    image_size,
+                    normalization,
+                    ..
+                } => {
+                    let url = store_url.unwrap_or(url.as_str());
+                    (
+                        Some(image_size),
+                        Some(store_normalizer(url, normalization)?),
+                    )
+                }
+                DataConfig::Synthetic { image_size, .. } => (Some(image_size), None),
+            };
+            let info = ServedPolicyInfo {
+                source: dir.to_path_buf(),
+                step,
+                image_size,
+                normalizer,
+            };
+            (policy, info)
+        };
+        let tokenizer_file = dir.join("tokenizer.json");
+        let tokenizer = match &policy.config.backbone.pretrained {
+            _ if tokenizer_file.exists() => QwenTokenizer::from_file(&tokenizer_file)?,
+            Some(pretrained) => QwenTokenizer::from_file(&pretrained.join("tokenizer.json"))?,
+            None => QwenTokenizer::byte_level(),
+        };
+        Ok(Self {
+            policy,
+            info,
+            tokenizer,
+            image_config: ImageProcessorConfig::default(),
+        })
+    }
+
+    /// Steps per chunk (H).
+    pub fn horizon(&self) -> usize {
+        self.policy.config.action_expert.horizon as usize
+    }
+
+    /// Values per action.
+    pub fn action_dim(&self) -> usize {
+        self.policy.config.action_expert.action_dim as usize
+    }
+
+    /// Flow-matching integration steps per prediction.
+    pub fn integration_steps(&self) -> usize {
+        self.policy.config.action_expert.inference_steps as usize
+    }
+
+    /// One action chunk `[H][action_dim]` per input, in one forward pass, in the dataset's
+    /// units when the store's normalisation is known.
+    pub fn predict(&self, inputs: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
+        let views: Vec<Vec<RgbImage>> = inputs
+            .iter()
+            .enumerate()
+            .map(|(i, input)| {
+                self.prepare_views(input)
+                    .with_context(|| format!("request {i}"))
+            })
+            .collect::<anyhow::Result<_>>()?;
+        let prompts: Vec<PromptSample> = views
+            .iter()
+            .zip(inputs)
+            .map(|(images, input)| PromptSample {
+                images,
+                instruction: &input.instruction,
+            })
+            .collect();
+        let batch = preprocess::build_batch(
+            &prompts,
+            &self.tokenizer,
+            &self.image_config,
+            PaddingSide::Left,
+        )?;
+        let chunk = self
+            .policy
+            .predict_actions(&batch)?
+            .to_kind(Kind::Float)
+            .to_device(Device::Cpu);
+        let values = Vec::<f32>::try_from(chunk.flatten(0, -1))?;
+        let (horizon, dim) = (self.horizon(), self.action_dim());
+        Ok(values
+            .chunks(horizon * dim)
+            .map(|chunk| {
+                chunk
+                    .chunks(dim)
+                    .map(|action| self.denormalize(action))
+                    .collect()
+            })
+            .collect())
+    }
+
+    fn prepare_views(&self, input: &PolicyInput) -> anyhow::Result<Vec<RgbImage>> {
+        anyhow::ensure!(
+            input.images.len() == VIEWS,
+            "images: expected {VIEWS} views (main, wrist), got {}",
+            input.images.len()
+        );
+        input
+            .images
+            .iter()
+            .enumerate()
+            .map(|(view, image)| {
+                let expected = image.width as usize * image.height as usize * 3;
+                anyhow::ensure!(
+                    image.width > 0 && image.height > 0 && image.data.len() == expected,
+                    "images[{view}]: {}x{} RGB needs {expected} bytes, got {}",
+                    image.width,
+                    image.height,
+                    image.data.len()
+                );
+                let image = match self.info.image_size {
+                    Some(side) => image.resize(ImageSize::square(side)),
+                    None => image.clone(),
+                };
+                Ok(RgbImage {
+                    height: image.height as i64,
+                    width: image.width as i64,
+                    pixels: image.data,
+                })
+            })
+            .collect()
+    }
+
+    fn denormalize(&self, action: &[f32]) -> Vec<f32> {
+        match (&self.info.normalizer, <[f32; 7]>::try_from(action)) {
+            (Some(normalizer), Ok(action)) => normalizer.denormalize_action(&action).to_vec(),
+            _ => action.to_vec(),
+        }
+    }
+}
+
+/// The action normaliser training used on the store at `url`.
+fn store_normalizer(url: &str, mode: sgwam_dataset::Normalization) -> anyhow::Result<Normalizer> {
+    let reader = StoreReader::open(url).map_err(|err| {
+        anyhow::anyhow!("opening the store {url} for its action statistics: {err}")
+    })?;
+    Ok(Normalizer::new(mode, &reader.manifest().action_stats, None))
+}
