@@ -22,3 +22,5 @@ scripts/importer-deps.sh
 cargo nextest run -p sgwam-dataset --features import-libero,import-lerobot-video --no-fail-fast
 # The PyTorch reference of the GPU benchmark, on its tiny config.
 .venv/bin/python bench/pytorch_reference/test_sgwam_step.py
+# The LIBERO client against a fake PolicyService (LIBERO itself is not installed here).
+.venv/bin/python scripts/libero_client/test_libero_client.py

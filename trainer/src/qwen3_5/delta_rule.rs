@@ -154,6 +154,7 @@ mod tests {
 
     #[test]
     fn chunked_matches_recurrent_for_lengths_around_the_chunk() {
+        let mut worst = 0.0f64;
         for (seq_len, chunk) in [
             (1, 4),
             (5, 4),
@@ -179,7 +180,9 @@ mod tests {
                 diff < 1e-5,
                 "T={seq_len} chunk={chunk}: max |diff| = {diff}"
             );
+            worst = worst.max(diff as f64);
         }
+        eprintln!("chunked vs recurrent gated delta rule: max |diff| {worst:.3e} over 7 lengths");
     }
 
     #[test]
