@@ -416,6 +416,93 @@ mod tests {
         assert_eq!(wilson_interval(0, 0, 1.96), (0.0, 1.0));
     }
 
+    /// A "policy" that replays the scripted expert on mirror copies of the evaluator's
+    /// episodes (same seeds, same executed actions, hence the same states): a competent
+    /// policy must be scored as one.
+    struct ExpertMirror {
+        config: EvalConfig,
+        tasks: Vec<(Suite, u32)>,
+        next_task: usize,
+        mirrors: Vec<(TabletopSim, sgwam_dataset::sim::ScriptedExpert, bool)>,
+    }
+
+    impl ChunkPolicy for ExpertMirror {
+        fn chunks(&mut self, inputs: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
+            if self.mirrors.iter().all(|(_, _, done)| *done) {
+                let (suite, task_id) = self.tasks[self.next_task];
+                self.next_task += 1;
+                let sim_config = SimConfig {
+                    image_size: self.config.image_size,
+                    max_steps: self.config.max_steps,
+                };
+                self.mirrors = (0..self.config.episodes_per_task)
+                    .map(|episode| {
+                        let seed = derive_seed(&[
+                            self.config.seed,
+                            suite as u64,
+                            task_id as u64,
+                            episode as u64,
+                        ]);
+                        let sim = TabletopSim::new(sim_config, suite.task(task_id), seed);
+                        (sim, sgwam_dataset::sim::ScriptedExpert::new(seed), false)
+                    })
+                    .collect();
+            }
+            let mut chunks = Vec::new();
+            for (sim, expert, done) in self.mirrors.iter_mut().filter(|m| !m.2) {
+                let mut chunk = Vec::new();
+                for _ in 0..self.config.replan_steps {
+                    let action = expert.act(sim);
+                    chunk.push(action.to_vec());
+                    if sim.step(&action).done {
+                        *done = true;
+                        break;
+                    }
+                }
+                chunks.push(chunk);
+            }
+            assert_eq!(
+                chunks.len(),
+                inputs.len(),
+                "mirrors out of step with the evaluator"
+            );
+            Ok(chunks)
+        }
+    }
+
+    #[test]
+    fn the_scripted_expert_is_scored_as_competent() {
+        let config = EvalConfig {
+            suites: vec![Suite::Spatial, Suite::Long],
+            tasks_per_suite: 3,
+            episodes_per_task: 3,
+            image_size: 16,
+            ..EvalConfig::default()
+        };
+        let tasks = config
+            .suites
+            .iter()
+            .flat_map(|&s| (0..config.tasks_per_suite).map(move |t| (s, t)))
+            .collect();
+        let mut expert = ExpertMirror {
+            config: config.clone(),
+            tasks,
+            next_task: 0,
+            mirrors: Vec::new(),
+        };
+        let report = evaluate(&mut expert, &config, |_| {}).unwrap();
+        let all = &report.rates.iter().find(|(_, s, _)| s == "all").unwrap().2;
+        assert_eq!(all.episodes, 18);
+        assert!(all.rate >= 0.8, "the expert scored {all:?}");
+        assert!(
+            report
+                .episodes
+                .iter()
+                .filter(|e| e.success)
+                .all(|e| e.steps < 400)
+        );
+    }
+
     #[test]
     fn a_still_policy_never_succeeds_and_rates_are_tabulated() {
         struct Still;
