@@ -250,10 +250,11 @@ fn run_task(
             .collect();
         let inputs: Vec<PolicyInput> = active.iter().map(|&i| envs[i].input()).collect();
         // The strip shows what the policy saw (perturbations included) every few queries.
-        if let (Some(strip), Some(0)) = (strip.as_mut(), active.first()) {
-            if queries % STRIP_EVERY_QUERIES == 0 && strip.len() < STRIP_FRAMES {
-                strip.push(inputs[0].images[0].clone());
-            }
+        if let (Some(strip), Some(0)) = (strip.as_mut(), active.first())
+            && queries.is_multiple_of(STRIP_EVERY_QUERIES)
+            && strip.len() < STRIP_FRAMES
+        {
+            strip.push(inputs[0].images[0].clone());
         }
         queries += 1;
         let chunks = policy.chunks(&inputs)?;

@@ -71,14 +71,14 @@ impl DataPipeline {
     }
 
     /// The next batch, on the training device, and how many samples it holds.
-    pub fn next(&mut self) -> anyhow::Result<(TrainingBatch, usize)> {
+    pub fn next_batch(&mut self) -> anyhow::Result<(TrainingBatch, usize)> {
         let prepared = match &mut self.worker {
             Worker::Idle(source) if self.depth == 0 => {
                 prepare(source.as_mut(), &self.builder, self.batch_size, self.device)?
             }
             Worker::Idle(_) => {
                 self.start();
-                return self.next();
+                return self.next_batch();
             }
             Worker::Running { batches, .. } => match batches.recv() {
                 Ok(prepared) => prepared?,
@@ -234,8 +234,8 @@ mod tests {
         let mut ahead = pipeline(Box::new(source()), 2);
         let mut cursors = Vec::new();
         for _ in 0..4 {
-            let (a, n) = plain.next().unwrap();
-            let (b, m) = ahead.next().unwrap();
+            let (a, n) = plain.next_batch().unwrap();
+            let (b, m) = ahead.next_batch().unwrap();
             assert_eq!((n, m), (3, 3));
             assert_eq!(fingerprint(&a), fingerprint(&b));
             // The cursor counts what was handed out, not what the thread read ahead.
@@ -243,12 +243,12 @@ mod tests {
             cursors.push(ahead.cursor());
         }
         // Back to the cursor after batch 2: batches 3 and 4 come again, in order.
-        let (third, _) = plain.next().unwrap();
+        let (third, _) = plain.next_batch().unwrap();
         ahead.restore(&cursors[1]).unwrap();
-        let (again, _) = ahead.next().unwrap();
+        let (again, _) = ahead.next_batch().unwrap();
         let mut reference = pipeline(Box::new(source()), 0);
         reference.restore(&cursors[1]).unwrap();
-        let (expected, _) = reference.next().unwrap();
+        let (expected, _) = reference.next_batch().unwrap();
         assert_eq!(fingerprint(&again), fingerprint(&expected));
         assert_ne!(fingerprint(&again), fingerprint(&third));
     }
@@ -273,8 +273,8 @@ mod tests {
     #[test]
     fn a_source_error_reaches_the_training_thread_with_its_message() {
         let mut ahead = pipeline(Box::new(FailsSecond(0)), 2);
-        assert!(ahead.next().is_ok());
-        let err = ahead.next().unwrap_err();
+        assert!(ahead.next_batch().is_ok());
+        let err = ahead.next_batch().unwrap_err();
         assert!(format!("{err:#}").contains("shard 7 is corrupt"), "{err:#}");
     }
 }

@@ -220,7 +220,7 @@ impl Trainer {
         if let Some(timer) = &mut self.phases {
             timer.begin_step();
         }
-        let (batch, samples) = self.data.next()?;
+        let (batch, samples) = self.data.next_batch()?;
         self.optimizer
             .set_lr_factor(self.schedule.lr_factor(self.step))?;
         self.optimizer.zero_grad();
