@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # Installs the Debian packages the dataset importers' features build against, when missing:
 # libhdf5 for `import-libero` (LIBERO raw HDF5), FFmpeg's libraries and clang (bindgen) for
-# `import-lerobot-video` (AV1 through libdav1d, H.264). Needs root to install.
+# `import-lerobot-video` (AV1 through libdav1d, H.264), and the `ffmpeg` program that the
+# LeRobot test fixtures (tests/python/make_lerobot.py) encode their videos with. Needs root.
+# CI machines were seen with the libraries but without the program.
 set -euo pipefail
-packages=(pkg-config libhdf5-dev libavcodec-dev libavformat-dev libavutil-dev libswscale-dev clang)
+packages=(pkg-config libhdf5-dev libavcodec-dev libavformat-dev libavutil-dev libswscale-dev clang ffmpeg)
 missing=()
 for package in "${packages[@]}"; do
   if ! dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "install ok installed"; then
