@@ -12,7 +12,11 @@ use crate::error::{DatasetError, Result};
 use crate::image::ImageSize;
 use crate::rng::derive_seed;
 use crate::sample::Action;
-use crate::sim::{STATE_DIM, ScriptedExpert, SimConfig, Suite, TASKS_PER_SUITE, TabletopSim};
+use crate::sim::geometry_teacher::CELL_STATISTICS;
+use crate::sim::render::render_main_points;
+use crate::sim::{
+    STATE_DIM, ScriptedExpert, SimConfig, SimGeometryTeacher, Suite, TASKS_PER_SUITE, TabletopSim,
+};
 use crate::store::{EncodedFrame, ImageOrientation, Manifest, StoreWriter, WriterConfig};
 
 /// Attempts per episode before giving up (the expert solves >95% on the first).
@@ -31,6 +35,9 @@ pub struct SynthConfig {
     pub overwrite: bool,
     /// Threads simulating and encoding episodes.
     pub threads: usize,
+    /// Also compute the simulator's geometry teacher (features of this width, the policy's
+    /// `teacher_dim`) for every main-view frame; [`write_geometry_teacher_cache`] writes them.
+    pub geometry_teacher_dim: Option<u32>,
 }
 
 impl Default for SynthConfig {
@@ -45,6 +52,7 @@ impl Default for SynthConfig {
             max_shard_bytes: crate::store::DEFAULT_MAX_SHARD_BYTES,
             overwrite: false,
             threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            geometry_teacher_dim: None,
         }
     }
 }
@@ -57,6 +65,9 @@ pub struct SyntheticEpisode {
     pub seed: u64,
     pub instruction: String,
     pub frames: Vec<EncodedFrame>,
+    /// Per frame, the geometry teacher's cell statistics of the main view (empty unless
+    /// [`SynthConfig::geometry_teacher_dim`] is set).
+    pub geometry: Vec<Vec<[f32; CELL_STATISTICS]>>,
 }
 
 /// Simulates episode `index` of a run (retrying failed attempts).
@@ -71,13 +82,22 @@ pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpi
         image_size: config.image_size,
         max_steps: config.max_steps,
     };
+    let size = ImageSize::square(config.image_size);
+    let teacher = config
+        .geometry_teacher_dim
+        .map(|dim| SimGeometryTeacher::new(GEOMETRY_GRID, dim));
     for attempt in 0..MAX_ATTEMPTS {
         let seed = derive_seed(&[config.seed, index, attempt]);
         let mut sim = TabletopSim::new(sim_config, suite.task(task_id), seed);
         let mut expert = ScriptedExpert::new(seed);
         let mut frames = Vec::new();
+        let mut geometry = Vec::new();
         loop {
             let observation = sim.observe();
+            if let Some(teacher) = &teacher {
+                let points = render_main_points(sim.world(), size);
+                geometry.push(teacher.cell_statistics(&points, size));
+            }
             let action: Action = expert.act(&sim);
             frames.push(EncodedFrame {
                 main: config.codec.encode(&observation.main)?,
@@ -93,6 +113,7 @@ pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpi
                     seed,
                     instruction: sim.instruction().to_owned(),
                     frames,
+                    geometry,
                 });
             }
             if outcome.steps >= config.max_steps {
@@ -114,8 +135,22 @@ pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpi
 pub fn write_synthetic_store(
     url: &str,
     config: &SynthConfig,
-    mut progress: impl FnMut(u64),
+    progress: impl FnMut(u64),
 ) -> Result<Manifest> {
+    Ok(write_synthetic_store_with_geometry(url, config, progress)?.0)
+}
+
+/// The pooled grid of the geometry teacher: 8 × 8, one cell per VLM main-view token.
+pub const GEOMETRY_GRID: u32 = 8;
+
+/// [`write_synthetic_store`], also returning each episode's geometry statistics (empty
+/// unless `config.geometry_teacher_dim` is set), in episode order.
+pub fn write_synthetic_store_with_geometry(
+    url: &str,
+    config: &SynthConfig,
+    mut progress: impl FnMut(u64),
+) -> Result<(Manifest, Vec<Vec<Vec<[f32; CELL_STATISTICS]>>>)> {
+    let mut geometry = Vec::new();
     if config.episodes == 0 {
         return Err(DatasetError::config("episodes", "must be at least 1"));
     }
@@ -168,9 +203,75 @@ pub fn write_synthetic_store(
                 writer.push_encoded(frame)?;
             }
             writer.end_episode()?;
+            geometry.push(episode.geometry);
             next += 1;
             progress(next);
         }
     }
-    writer.finish()
+    Ok((writer.finish()?, geometry))
+}
+
+/// Writes the simulator geometry teacher's features of a store just written by
+/// [`write_synthetic_store_with_geometry`] as its teacher cache (default location beside the
+/// store, keyed by the store, the teacher and the loader's orientation); returns the
+/// cache's URL, what a job's `teacher_cache_url` takes.
+pub fn write_geometry_teacher_cache(
+    store_url: &str,
+    manifest: &Manifest,
+    geometry: &[Vec<Vec<[f32; CELL_STATISTICS]>>],
+    dim: u32,
+) -> Result<String> {
+    use crate::teacher_cache::{
+        CacheKey, CacheWriter, FeatureLayout, TEACHER_PREPROCESSING_VERSION, TeacherPreprocessing,
+        default_cache_url,
+    };
+    if geometry.len() != manifest.episodes.len() {
+        return Err(DatasetError::config(
+            "geometry",
+            format!(
+                "{} episodes of statistics for a store of {}",
+                geometry.len(),
+                manifest.episodes.len()
+            ),
+        ));
+    }
+    let teacher = SimGeometryTeacher::new(GEOMETRY_GRID, dim);
+    let key = CacheKey {
+        store_content_hash: manifest.content_hash.clone(),
+        teacher_weights_sha256: teacher.sha256(),
+        preprocessing: TeacherPreprocessing {
+            version: TEACHER_PREPROCESSING_VERSION,
+            image_size: manifest.main_camera.width,
+            pooled_grid: GEOMETRY_GRID,
+            // The frames as stored are what the loader hands the policy (upright).
+            orientation: manifest.orientation,
+        },
+    };
+    let url = default_cache_url(store_url, &key);
+    let layout = FeatureLayout {
+        tokens: GEOMETRY_GRID * GEOMETRY_GRID,
+        dim,
+    };
+    let created_by = format!(
+        "sgwam-dataset {} synth --geometry-teacher",
+        env!("CARGO_PKG_VERSION")
+    );
+    let (mut writer, _) = CacheWriter::open(
+        &url,
+        manifest,
+        key,
+        layout,
+        &teacher.description(),
+        &created_by,
+    )?;
+    for episode in writer.pending_episodes() {
+        let features: Vec<half::f16> = geometry[episode as usize]
+            .iter()
+            .flat_map(|cells| teacher.features(cells))
+            .map(half::f16::from_f32)
+            .collect();
+        writer.write_episode(episode, &features)?;
+    }
+    writer.finish()?;
+    Ok(url)
 }

@@ -81,3 +81,84 @@ fn the_store_does_not_depend_on_the_thread_count() {
     assert_ne!(one.generation, three.generation);
     assert_eq!(one.content_hash, three.content_hash);
 }
+
+/// The simulator's geometry teacher, written at synth time as the store's teacher cache:
+/// the loader hands each sample the features of its own main-view frame.
+#[test]
+fn the_geometry_teacher_cache_holds_each_frames_scene_geometry() {
+    use sgwam_dataset::sim::render::render_main_points;
+    use sgwam_dataset::sim::{ScriptedExpert, SimGeometryTeacher};
+    use sgwam_dataset::synth::{
+        GEOMETRY_GRID, write_geometry_teacher_cache, write_synthetic_store_with_geometry,
+    };
+    use sgwam_dataset::teacher_cache::CacheExpectation;
+    use sgwam_dataset::{ImageOrientation, TeacherCache};
+
+    let path = temp_path("synth-geometry");
+    let url = path.to_str().unwrap();
+    let dim = 32;
+    let config = SynthConfig {
+        episodes: 3,
+        geometry_teacher_dim: Some(dim),
+        ..config(2)
+    };
+    let (manifest, geometry) = write_synthetic_store_with_geometry(url, &config, |_| {}).unwrap();
+    assert_eq!(geometry.len(), 3);
+    for (episode, frames) in manifest.episodes.iter().zip(&geometry) {
+        assert_eq!(frames.len() as u64, episode.n_frames);
+    }
+    let cache_url = write_geometry_teacher_cache(url, &manifest, &geometry, dim).unwrap();
+    let reader = StoreReader::open(url).unwrap();
+    let teacher = SimGeometryTeacher::new(GEOMETRY_GRID, dim);
+    let cache = TeacherCache::open(
+        &cache_url,
+        &reader,
+        &CacheExpectation {
+            orientation: ImageOrientation::Rotated180,
+            teacher_weights_sha256: Some(teacher.sha256()),
+        },
+    )
+    .unwrap();
+    assert_eq!(cache.manifest().layout.tokens, 64);
+    assert!(cache.manifest().teacher.contains("stand-in for VGGT"));
+
+    // Replay episode 1 (attempt 0 succeeds for this seed) and recompute frame 5's features.
+    let episode = generate_episode(&config, 1).unwrap();
+    let size = ImageSize::square(config.image_size);
+    let mut sim = TabletopSim::new(
+        SimConfig {
+            image_size: config.image_size,
+            max_steps: config.max_steps,
+        },
+        episode.suite.task(episode.task_id),
+        episode.seed,
+    );
+    let mut expert = ScriptedExpert::new(episode.seed);
+    for _ in 0..5 {
+        let action = expert.act(&sim);
+        sim.step(&action);
+    }
+    let expected =
+        teacher.features(&teacher.cell_statistics(&render_main_points(sim.world(), size), size));
+    let cached = cache.features(1, 5).unwrap();
+    assert_eq!(cached.shape, vec![64, dim as usize]);
+    let diff = cached
+        .data
+        .iter()
+        .zip(&expected)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    // f16 storage: features are at most sqrt(2/dim) = 0.25 in size.
+    assert!(
+        diff < 1e-3,
+        "cached features differ from the recomputed ones by {diff}"
+    );
+    // By the last frame the expert has moved an object: the geometry changed.
+    let last = manifest.episodes[1].n_frames - 1;
+    let moved = cache.features(1, last).unwrap().data != cache.features(1, 0).unwrap().data;
+    assert!(
+        moved,
+        "episode 1's first and last frames have the same geometry"
+    );
+    std::fs::remove_dir_all(&path).ok();
+}

@@ -5,12 +5,14 @@
 
 pub mod env;
 pub mod expert;
+pub mod geometry_teacher;
 pub mod render;
 pub mod tasks;
 pub mod world;
 
 pub use env::{Observation, ResolvedGoal, STATE_DIM, SimConfig, StepOutcome, TabletopSim};
 pub use expert::ScriptedExpert;
+pub use geometry_teacher::SimGeometryTeacher;
 pub use tasks::{Suite, TASKS_PER_SUITE, TaskSpec};
 
 #[cfg(test)]

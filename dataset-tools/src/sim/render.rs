@@ -49,6 +49,53 @@ pub fn render_main(world: &World, size: ImageSize) -> RgbImage {
     image
 }
 
+/// The 3-D table point `[x, y, z]` each main-view pixel shows, painted in the same order as
+/// [`render_main`] (table, then objects far to near, the carried one last): the scene's
+/// geometry as the main camera sees it, for the simulator's geometry teacher. The gripper
+/// is left out, as VGGT's features describe the scene, not the robot's pose.
+pub fn render_main_points(world: &World, size: ImageSize) -> Vec<[f32; 3]> {
+    let view = MainView { size };
+    let width = size.width as usize;
+    let mut points = Vec::with_capacity(width * size.height as usize);
+    for row in 0..size.height {
+        for col in 0..size.width {
+            let (x, y) = view.table_point(col, row, 0.0);
+            points.push([x, y, 0.0]);
+        }
+    }
+    let held = world.held();
+    let mut order: Vec<usize> = (0..world.objects.len())
+        .filter(|&i| Some(i) != held)
+        .collect();
+    order.sort_by(|&a, &b| world.objects[b].y.total_cmp(&world.objects[a].y));
+    order.extend(held);
+    for index in order {
+        let object = &world.objects[index];
+        let (c0, r0, c1, r1) =
+            view.bounds(object.x, object.y, object.radius, object.z, object.top());
+        for row in r0..r1 {
+            for col in c0..c1 {
+                let at = row as usize * width + col as usize;
+                let (tx, ty) = view.table_point(col, row, object.top());
+                if object.contains(tx, ty) {
+                    points[at] = [tx, ty, object.top()];
+                    continue;
+                }
+                // The front face, at the highest height that projects here.
+                let steps = 6;
+                if let Some(h) = (0..steps).rev().find_map(|k| {
+                    let h = object.z + object.height * k as f32 / steps as f32;
+                    let (sx, sy) = view.table_point(col, row, h);
+                    object.contains(sx, sy).then_some((sx, sy, h))
+                }) {
+                    points[at] = [h.0, h.1, h.2];
+                }
+            }
+        }
+    }
+    points
+}
+
 /// Renders the wrist camera.
 pub fn render_wrist(world: &World, size: ImageSize) -> RgbImage {
     let gripper = &world.gripper;

@@ -6,7 +6,9 @@ use anyhow::Context;
 use clap::Args;
 use sgwam_dataset::ImageCodec;
 use sgwam_dataset::sim::Suite;
-use sgwam_dataset::synth::{SynthConfig, write_synthetic_store};
+use sgwam_dataset::synth::{
+    SynthConfig, write_geometry_teacher_cache, write_synthetic_store_with_geometry,
+};
 
 use crate::cli::progress;
 
@@ -35,6 +37,12 @@ pub struct SynthArgs {
     /// Simulation threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Also write the simulator's geometry teacher (main-view depth and 3-D point
+    /// statistics per 8x8 cell, a stand-in for VGGT on this benchmark) as the store's
+    /// teacher cache, with features of this width (the policy's teacher_dim, 2048 for the
+    /// VGGT-sized projector).
+    #[arg(long, value_name = "DIM", num_args = 0..=1, default_missing_value = "2048")]
+    geometry_teacher: Option<u32>,
 }
 
 /// Parses `png`, `raw`, `jpeg` or `jpeg:90`.
@@ -70,11 +78,16 @@ pub fn run(args: SynthArgs) -> anyhow::Result<ExitCode> {
         codec: parse_codec(&args.codec)?,
         overwrite: args.overwrite,
         threads: args.threads.unwrap_or(defaults.threads),
+        geometry_teacher_dim: args.geometry_teacher,
         ..defaults
     };
+    if args.geometry_teacher == Some(0) {
+        anyhow::bail!("--geometry-teacher: the feature width must be at least 1");
+    }
     let bar = progress::bar(config.episodes, "episodes");
-    let manifest = write_synthetic_store(&args.out, &config, |done| bar.set_position(done))
-        .with_context(|| format!("writing synthetic store to {}", args.out))?;
+    let (manifest, geometry) =
+        write_synthetic_store_with_geometry(&args.out, &config, |done| bar.set_position(done))
+            .with_context(|| format!("writing synthetic store to {}", args.out))?;
     bar.finish_and_clear();
     println!(
         "wrote {}: {} episodes, {} frames, {} tasks, {} shards",
@@ -84,5 +97,13 @@ pub fn run(args: SynthArgs) -> anyhow::Result<ExitCode> {
         manifest.tasks.len(),
         manifest.shards.len()
     );
+    if let Some(dim) = args.geometry_teacher {
+        let url = write_geometry_teacher_cache(&args.out, &manifest, &geometry, dim)
+            .context("writing the geometry teacher's cache")?;
+        println!(
+            "teacher cache: {url} (simulator geometry teacher, [64, {dim}] per frame); set it \
+             as the job's teacher_cache_url"
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
