@@ -19,7 +19,7 @@ torch_lib=$(python3 -c 'import os, torch; print(os.path.join(os.path.dirname(tor
 export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
-"$trainer" teacher-bench --device cuda --dtype bf16 --batch-sizes 1,8,32,64 \
+"$trainer" teacher-bench --device cuda --dtype bf16 --batch-sizes ${TEACHER_BATCHES:-1,8,32,64} \
   --cache-episodes 16 --cache-batch-size 32 2>&1 | tee "$out/ours.txt"
-python3 tests/python/vggt_bench.py --official "$official" --batch-sizes 1,8,32,64 2>&1 \
+python3 tests/python/vggt_bench.py --official "$official" --batch-sizes ${TEACHER_BATCHES:-1,8,32,64} 2>&1 \
   | tee "$out/official.txt"
