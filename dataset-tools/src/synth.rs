@@ -67,7 +67,7 @@ pub struct SyntheticEpisode {
     pub frames: Vec<EncodedFrame>,
     /// Per frame, the geometry teacher's cell statistics of the main view (empty unless
     /// [`SynthConfig::geometry_teacher_dim`] is set).
-    pub geometry: Vec<Vec<[f32; CELL_STATISTICS]>>,
+    pub geometry: EpisodeGeometry,
 }
 
 /// Simulates episode `index` of a run (retrying failed attempts).
@@ -140,6 +140,9 @@ pub fn write_synthetic_store(
     Ok(write_synthetic_store_with_geometry(url, config, progress)?.0)
 }
 
+/// One episode's geometry-teacher statistics: per frame, per grid cell.
+pub type EpisodeGeometry = Vec<Vec<[f32; CELL_STATISTICS]>>;
+
 /// The pooled grid of the geometry teacher: 8 × 8, one cell per VLM main-view token.
 pub const GEOMETRY_GRID: u32 = 8;
 
@@ -149,7 +152,7 @@ pub fn write_synthetic_store_with_geometry(
     url: &str,
     config: &SynthConfig,
     mut progress: impl FnMut(u64),
-) -> Result<(Manifest, Vec<Vec<Vec<[f32; CELL_STATISTICS]>>>)> {
+) -> Result<(Manifest, Vec<EpisodeGeometry>)> {
     let mut geometry = Vec::new();
     if config.episodes == 0 {
         return Err(DatasetError::config("episodes", "must be at least 1"));
@@ -218,7 +221,7 @@ pub fn write_synthetic_store_with_geometry(
 pub fn write_geometry_teacher_cache(
     store_url: &str,
     manifest: &Manifest,
-    geometry: &[Vec<Vec<[f32; CELL_STATISTICS]>>],
+    geometry: &[EpisodeGeometry],
     dim: u32,
 ) -> Result<String> {
     use crate::teacher_cache::{
