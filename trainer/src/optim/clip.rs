@@ -35,7 +35,7 @@ pub fn clip_grad_norm<'a>(
     params: impl IntoIterator<Item = &'a Tensor>,
     max_norm: f64,
 ) -> Result<GradNorm, OptimError> {
-    let mut grads: Vec<Tensor> = params
+    let grads: Vec<Tensor> = params
         .into_iter()
         .map(Tensor::grad)
         .filter(Tensor::defined)
@@ -46,14 +46,27 @@ pub fn clip_grad_norm<'a>(
             clipped: false,
         });
     };
-    let device = first.device();
-    if device.is_cuda() {
-        return clip_multi_tensor(&grads, max_norm);
-    }
-    let norms = grads
-        .iter()
-        .map(|g| Ok(tensor_norm(g)?.f_to_device(device)?))
-        .collect::<Result<Vec<_>, OptimError>>()?;
+    scale_to_norm(&grads, max_norm, first.device().is_cuda())
+}
+
+/// Measures the global norm of `grads` and scales them in place to at most `max_norm`,
+/// per tensor or (`multi_tensor`, the GPU form, as torch's `clip_grad_norm_(foreach=True)`)
+/// with one multi-tensor norm kernel and one multi-tensor multiply.
+fn scale_to_norm(
+    grads: &[Tensor],
+    max_norm: f64,
+    multi_tensor: bool,
+) -> Result<GradNorm, OptimError> {
+    let refs: Vec<&Tensor> = grads.iter().collect();
+    let norms = if multi_tensor {
+        foreach_norm_f32(&refs)?
+    } else {
+        let device = grads[0].device();
+        grads
+            .iter()
+            .map(|g| Ok(tensor_norm(g)?.f_to_device(device)?))
+            .collect::<Result<Vec<_>, OptimError>>()?
+    };
     let total = Tensor::f_stack(&norms, 0)?.f_norm()?;
     let total_norm = total.f_double_value(&[])?;
     if !total_norm.is_finite() {
@@ -70,42 +83,18 @@ pub fn clip_grad_norm<'a>(
         .f_mul_scalar(max_norm)?
         .f_clamp_max(1.0)?;
     let clipped = coef.f_double_value(&[])? < 1.0;
-    let _guard = tch::no_grad_guard();
-    for grad in &mut grads {
-        // Multiplying by exactly 1 when not clipping is a no-op, as in torch; skip the work.
-        if clipped {
-            let _ = grad.f_mul_(&coef.f_to_device(grad.device())?)?;
-        }
-    }
-    Ok(GradNorm {
-        total_norm,
-        clipped,
-    })
-}
-
-/// The GPU form, as torch's `clip_grad_norm_(foreach=True)`: one multi-tensor norm kernel,
-/// one sync for the total (the caller needs it on the host anyway), and one multi-tensor
-/// multiply by the clamped coefficient, read on the device.
-fn clip_multi_tensor(grads: &[Tensor], max_norm: f64) -> Result<GradNorm, OptimError> {
-    let refs: Vec<&Tensor> = grads.iter().collect();
-    let norms = foreach_norm_f32(&refs)?;
-    let total = Tensor::f_stack(&norms, 0)?.f_norm()?;
-    let total_norm = total.f_double_value(&[])?;
-    if !total_norm.is_finite() {
-        return Ok(GradNorm {
-            total_norm,
-            clipped: false,
-        });
-    }
-    let clipped = max_norm / (total_norm + 1e-6) < 1.0;
+    // Multiplying by exactly 1 when not clipping is a no-op, as in torch; skip the work.
     if clipped {
-        let coef = total
-            .f_add_scalar(1e-6)?
-            .f_reciprocal()?
-            .f_mul_scalar(max_norm)?
-            .f_clamp_max(1.0)?;
         let _guard = tch::no_grad_guard();
-        foreach_mul_tensor_(&refs, &coef)?;
+        if multi_tensor {
+            foreach_mul_tensor_(&refs, &coef)?;
+        } else {
+            for grad in grads {
+                let _ = grad
+                    .shallow_clone()
+                    .f_mul_(&coef.f_to_device(grad.device())?)?;
+            }
+        }
     }
     Ok(GradNorm {
         total_norm,
@@ -171,7 +160,7 @@ mod tests {
             let (per_tensor, multi) = (make(), make());
             let a = clip_grad_norm(&per_tensor, 1.3).unwrap();
             let grads: Vec<Tensor> = multi.iter().map(Tensor::grad).collect();
-            let b = clip_multi_tensor(&grads, 1.3).unwrap();
+            let b = scale_to_norm(&grads, 1.3, true).unwrap();
             assert_eq!(a, b, "{kind:?}");
             for (x, y) in per_tensor.iter().zip(&multi) {
                 assert!(x.grad().equal(&y.grad()), "{kind:?}");
@@ -179,7 +168,7 @@ mod tests {
         }
         let nan = [param_with_grad(&[f32::NAN, 1.0])];
         let grads: Vec<Tensor> = nan.iter().map(Tensor::grad).collect();
-        let norm = clip_multi_tensor(&grads, 1.0).unwrap();
+        let norm = scale_to_norm(&grads, 1.0, true).unwrap();
         assert!(norm.total_norm.is_nan() && !norm.clipped);
     }
 
