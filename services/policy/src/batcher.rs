@@ -124,7 +124,6 @@ fn serve_batches(
     config: BatchingConfig,
     stats: &Mutex<LatencyStats>,
 ) {
-    let _guard = tch::no_grad_guard();
     while let Ok(first) = queue.recv() {
         let jobs = gather(first, queue, config);
         let started = Instant::now();

@@ -24,7 +24,7 @@ pub trait ChunkPolicy {
 
 impl ChunkPolicy for sgwam_trainer::serving::ServedPolicy {
     fn chunks(&mut self, inputs: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
-        tch::no_grad(|| self.predict(inputs))
+        self.predict(inputs)
     }
 }
 

@@ -1,7 +1,5 @@
 //! `sgwam.v1.PolicyService` over the batching thread.
 
-use std::net::SocketAddr;
-
 use sgwam_proto::v1::policy_service_server::{PolicyService, PolicyServiceServer};
 use sgwam_proto::v1::{
     GetPolicyInfoRequest, GetPolicyInfoResponse, InferRequest, InferResponse, RgbImage,
@@ -147,9 +145,4 @@ pub async fn serve(
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await?;
     Ok(())
-}
-
-/// The address a listener actually bound (port 0 picks a free one).
-pub fn bound(listener: &tokio::net::TcpListener) -> anyhow::Result<SocketAddr> {
-    Ok(listener.local_addr()?)
 }
