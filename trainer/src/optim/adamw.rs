@@ -213,11 +213,10 @@ impl AdamW {
         self.param_states().map(|s| &s.param)
     }
 
-    /// The fp32 master copy of the bf16/f16 parameter `name` (what the update runs on).
-    pub fn master(&self, name: &str) -> Option<&Tensor> {
+    /// Each bf16/f16 parameter's name and its fp32 master copy (what the update runs on).
+    pub fn masters(&self) -> impl Iterator<Item = (&str, &Tensor)> {
         self.param_states()
-            .find(|s| s.name == name)
-            .and_then(|s| s.master.as_ref())
+            .filter_map(|s| s.master.as_ref().map(|m| (s.name.as_str(), m)))
     }
 
     fn param_states(&self) -> impl Iterator<Item = &ParamState> {

@@ -162,11 +162,7 @@ impl Trainer {
         if config.train.precision == Precision::Bf16
             && let Some(ema) = &mut policy.ema
         {
-            let by_name: HashMap<&str, &Tensor> = optimizer
-                .param_names()
-                .into_iter()
-                .filter_map(|name| optimizer.master(name).map(|m| (name, m)))
-                .collect();
+            let by_name: HashMap<&str, &Tensor> = optimizer.masters().collect();
             ema.follow_masters(|name| by_name.get(name).copied())
                 .map_err(|missing| {
                     anyhow::anyhow!("the EMA pathway's {missing:?} have no fp32 master")
