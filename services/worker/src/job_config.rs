@@ -9,7 +9,6 @@
 use anyhow::Context;
 use serde_json::{Map, Value};
 use sgwam_trainer::train::TrainConfig;
-use sgwam_trainer::train::config::DataConfig;
 
 /// Where each flat `TrainingConfig` field of the job spec lives in [`TrainConfig`].
 const FIELD_PATHS: &[(&str, &str)] = &[
@@ -39,11 +38,23 @@ const FIELD_PATHS: &[(&str, &str)] = &[
     ("seed", "train.seed"),
 ];
 
+/// Where an assignment's data comes from: the job's `dataset_url` and `teacher_cache_url`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct JobData<'a> {
+    pub dataset_url: &'a str,
+    pub teacher_cache_url: &'a str,
+}
+
 /// The trainer config of an assignment. The base is the embedded demo config for the tiny
-/// backbone (sizes that fit it) and the paper's defaults for real backbones.
+/// backbone (sizes that fit it) and the paper's defaults for real backbones. A job with a
+/// `dataset_url` reads that store (with its `teacher_cache_url` as the geometry targets): its
+/// `data` starts as that store, so overrides such as `data.image_size` refine it. The result
+/// is checked by the trainer's own validation, so an error names the field as the trainer
+/// knows it.
 pub fn resolve_train_config(
     config_json: &str,
     checkpoint_every: u64,
+    data: JobData<'_>,
 ) -> anyhow::Result<TrainConfig> {
     let resolved: Value = if config_json.trim().is_empty() {
         Value::Object(Map::new())
@@ -63,6 +74,13 @@ pub fn resolve_train_config(
         TrainConfig::default()
     };
     let mut config = serde_json::to_value(base)?;
+    if !data.dataset_url.is_empty() {
+        let mut store = serde_json::json!({"kind": "store", "url": data.dataset_url});
+        if !data.teacher_cache_url.is_empty() {
+            store["teacher_cache"] = Value::from(data.teacher_cache_url);
+        }
+        config["data"] = store;
+    }
     // Training fields first, then overrides (which win), as the coordinator resolved them.
     let (flat, overrides): (Vec<_>, Vec<_>) = resolved
         .into_iter()
@@ -79,8 +97,12 @@ pub fn resolve_train_config(
         let slot = config
             .as_object_mut()
             .expect("a config serializes to an object")
-            .entry(key)
+            .entry(key.clone())
             .or_insert(Value::Null);
+        if key == "data" && names_another_data_kind(slot, &value) {
+            // A different source: none of the default's keys apply to it.
+            *slot = Value::Null;
+        }
         merge(slot, value);
     }
     if checkpoint_every > 0 {
@@ -90,34 +112,38 @@ pub fn resolve_train_config(
             Value::from(checkpoint_every),
         )?;
     }
+    check_generated_data_has_no_urls(&config["data"], data)?;
     let text = serde_json::to_string(&config)?;
     Ok(TrainConfig::from_yaml_str(&text)?)
 }
 
-/// Points the config at the job's store and teacher-feature cache (the assignment's URLs)
-/// where the job's own overrides did not set them; a store is read with the loader's
-/// defaults otherwise.
-pub fn apply_data_urls(
-    config: &mut TrainConfig,
-    dataset_url: &str,
-    teacher_cache_url: &str,
-) -> anyhow::Result<()> {
-    if !dataset_url.is_empty() && !matches!(config.data, DataConfig::Store { .. }) {
-        config.data =
-            serde_json::from_value(serde_json::json!({"kind": "store", "url": dataset_url}))?;
+/// Whether a `data` override names a source kind other than the one in `current`.
+fn names_another_data_kind(current: &Value, data_override: &Value) -> bool {
+    match data_override.get("kind") {
+        Some(kind) => current.get("kind") != Some(kind),
+        None => false,
     }
-    if !teacher_cache_url.is_empty() {
-        match &mut config.data {
-            DataConfig::Store { teacher_cache, .. } => {
-                teacher_cache.get_or_insert_with(|| teacher_cache_url.to_string());
-            }
-            DataConfig::Synthetic { .. } => anyhow::bail!(
-                "teacher_cache_url {teacher_cache_url} is set without a dataset_url: the \
-                 generated demo data has no teacher cache"
-            ),
-        }
+}
+
+/// Generated demonstrations have no store and no teacher cache: a job that switched to them
+/// while naming either contradicts itself.
+fn check_generated_data_has_no_urls(data: &Value, urls: JobData<'_>) -> anyhow::Result<()> {
+    if data.get("kind").and_then(Value::as_str) != Some("synthetic") {
+        return Ok(());
     }
-    config.validate()?;
+    if !urls.dataset_url.is_empty() {
+        anyhow::bail!(
+            "invalid config key `data.kind`: `synthetic` contradicts the job's dataset_url {}",
+            urls.dataset_url
+        );
+    }
+    if !urls.teacher_cache_url.is_empty() {
+        anyhow::bail!(
+            "teacher_cache_url {} is set without a dataset_url: the generated demo data has no \
+             teacher cache",
+            urls.teacher_cache_url
+        );
+    }
     Ok(())
 }
 
@@ -153,7 +179,18 @@ fn insert_at(root: &mut Value, path: &str, value: Value) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
+    use sgwam_trainer::train::config::DataConfig;
+
     use super::*;
+
+    const NO_DATA: JobData<'static> = JobData {
+        dataset_url: "",
+        teacher_cache_url: "",
+    };
+    const STORE: JobData<'static> = JobData {
+        dataset_url: "/data/store",
+        teacher_cache_url: "/data/store/teacher-cache/abc",
+    };
 
     #[test]
     fn flat_fields_and_overrides_land_in_the_trainer_config() {
@@ -161,6 +198,7 @@ mod tests {
             r#"{"n_dynamics_tokens": 4, "lambda_pred": 0.0, "total_steps": 30,
                 "model": {"world_model": {"null_actions": true}}}"#,
             5,
+            NO_DATA,
         )
         .unwrap();
         assert_eq!(config.model.n_dynamics_tokens, 4);
@@ -177,8 +215,7 @@ mod tests {
 
     #[test]
     fn the_jobs_store_and_teacher_cache_urls_reach_the_data_config() {
-        let mut config = resolve_train_config("{}", 0).unwrap();
-        apply_data_urls(&mut config, "/data/store", "/data/store/teacher-cache/abc").unwrap();
+        let config = resolve_train_config("{}", 0, STORE).unwrap();
         let DataConfig::Store {
             url, teacher_cache, ..
         } = &config.data
@@ -191,18 +228,68 @@ mod tests {
             Some("/data/store/teacher-cache/abc")
         );
         // The geometry loss (on by default) needs the cache.
-        let mut config = resolve_train_config("{}", 0).unwrap();
-        let err = apply_data_urls(&mut config, "/data/store", "").unwrap_err();
+        let no_cache = JobData {
+            teacher_cache_url: "",
+            ..STORE
+        };
+        let err = resolve_train_config("{}", 0, no_cache).unwrap_err();
         assert!(format!("{err:#}").contains("data.teacher_cache"), "{err:#}");
-        let mut config = resolve_train_config("{}", 0).unwrap();
-        assert!(apply_data_urls(&mut config, "", "/cache").is_err());
+        let no_store = JobData {
+            dataset_url: "",
+            ..STORE
+        };
+        let err = resolve_train_config("{}", 0, no_store).unwrap_err();
+        assert!(
+            format!("{err:#}").contains("without a dataset_url"),
+            "{err:#}"
+        );
+    }
+
+    #[test]
+    fn data_overrides_refine_the_jobs_store() {
+        let overrides = r#"{"data": {"image_size": 128, "threads": 2}}"#;
+        let config = resolve_train_config(overrides, 0, STORE).unwrap();
+        let DataConfig::Store {
+            url,
+            image_size,
+            threads,
+            teacher_cache,
+            ..
+        } = &config.data
+        else {
+            panic!("not a store: {:?}", config.data);
+        };
+        assert_eq!(
+            (url.as_str(), *image_size, *threads),
+            ("/data/store", 128, 2)
+        );
+        assert_eq!(
+            teacher_cache.as_deref(),
+            Some("/data/store/teacher-cache/abc")
+        );
+        // Naming another kind replaces the default source instead of mixing their keys.
+        let overrides = r#"{"data": {"kind": "store", "url": "/elsewhere", "image_size": 96},
+                            "model": {"geometry": {"enabled": false}}}"#;
+        let config = resolve_train_config(overrides, 0, NO_DATA).unwrap();
+        let DataConfig::Store {
+            url, image_size, ..
+        } = &config.data
+        else {
+            panic!("not a store: {:?}", config.data);
+        };
+        assert_eq!((url.as_str(), *image_size), ("/elsewhere", 96));
+        let overrides =
+            r#"{"data": {"kind": "synthetic", "episodes": 8, "image_size": 32, "seed": 1}}"#;
+        let err = resolve_train_config(overrides, 0, STORE).unwrap_err();
+        assert!(format!("{err:#}").contains("data.kind"), "{err:#}");
     }
 
     #[test]
     fn a_bad_value_is_named_by_its_trainer_path() {
-        let err = resolve_train_config(r#"{"model": {"geometry": {"lamda": 1}}}"#, 0).unwrap_err();
+        let err = resolve_train_config(r#"{"model": {"geometry": {"lamda": 1}}}"#, 0, NO_DATA)
+            .unwrap_err();
         assert!(format!("{err:#}").contains("lamda"), "{err:#}");
-        let err = resolve_train_config(r#"{"batch_size": 0}"#, 0).unwrap_err();
+        let err = resolve_train_config(r#"{"batch_size": 0}"#, 0, NO_DATA).unwrap_err();
         assert!(format!("{err:#}").contains("train.batch_size"), "{err:#}");
     }
 }

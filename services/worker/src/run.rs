@@ -25,7 +25,7 @@ use tracing::Instrument;
 
 use crate::agent::{Client, WorkerConfig};
 use crate::failure::{RunError, WatchedCollective, classify};
-use crate::job_config::{apply_data_urls, resolve_train_config};
+use crate::job_config::{JobData, resolve_train_config};
 use crate::reporter::{Reporter, retryable};
 
 /// How long one rank waits for the others to join the collective.
@@ -149,15 +149,13 @@ async fn train(
     control: Arc<RunControl>,
     reporter: &Reporter,
 ) -> Result<RunOutcome, RunError> {
-    let mut train_config =
-        resolve_train_config(&assignment.config_json, assignment.checkpoint_every)
+    let data = JobData {
+        dataset_url: &assignment.dataset_url,
+        teacher_cache_url: &assignment.teacher_cache_url,
+    };
+    let train_config =
+        resolve_train_config(&assignment.config_json, assignment.checkpoint_every, data)
             .map_err(RunError::training)?;
-    apply_data_urls(
-        &mut train_config,
-        &assignment.dataset_url,
-        &assignment.teacher_cache_url,
-    )
-    .map_err(RunError::training)?;
     let collective = join_collective(&mut client, worker_id, assignment, config)
         .await
         .map_err(RunError::peer_lost)?;
