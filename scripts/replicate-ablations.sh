@@ -1,0 +1,164 @@
+#!/usr/bin/env bash
+# The small-scale replication of the paper's ablations on the synthetic LIBERO-shaped suites,
+# through the coordinator's sweeps, then closed-loop evaluation of every trial.
+#
+#   scripts/replicate-ablations.sh OUT_DIR
+#
+# 1. `sgwam-dataset synth` writes a store of scripted demonstrations of all 40 tasks with the
+#    simulator's geometry teacher as its teacher cache.
+# 2. A coordinator (SQLite, local object store) and WORKERS workers start on loopback.
+# 3. Three sweeps share one base job (the tiny SG-WAM, N_q = 8, lambda_geo = lambda_pred = 0.1,
+#    same steps, batch, seed and store): the module ablation (geometry x world model, 4 trials,
+#    the full SG-WAM among them), the token count (N_q in {1, 4, 16}; 8 is the full model) and
+#    the null-action variant.
+# 4. Every trial's final checkpoint, and the full model's architecture with random weights (the
+#    floor), run the four suites closed loop (`sgwam-policy eval`, held-out layouts).
+# 5. scripts/replication_table.py writes OUT_DIR/replication.md: success rates with Wilson
+#    intervals and episode counts, and each trial's final losses.
+#
+# Settings (environment): BIN (release binaries, default target/release), DEVICE (cpu or
+# cuda), STEPS (per trial, default 2000), BATCH (16), WORKERS (8: every trial at once),
+# THREADS (libtorch threads a worker, default cores / WORKERS), EPISODES (store, 400),
+# EVAL_EPISODES (per task, 5), EVAL_TASKS (per suite, 10), EVAL_MAX_STEPS (per episode, 400),
+# EVAL_JOBS (evaluations at once, 4), TRAIN_DEADLINE_S (give up
+# waiting for the sweeps after this long, default none).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${1:?usage: scripts/replicate-ablations.sh OUT_DIR}
+bin=${BIN:-target/release}
+device=${DEVICE:-cpu}
+steps=${STEPS:-2000}
+batch=${BATCH:-16}
+workers=${WORKERS:-8}
+cores=$(nproc)
+threads=${THREADS:-$(((cores / workers) > 0 ? cores / workers : 1))}
+episodes=${EPISODES:-400}
+eval_episodes=${EVAL_EPISODES:-5}
+eval_tasks=${EVAL_TASKS:-10}
+eval_max_steps=${EVAL_MAX_STEPS:-400}
+eval_jobs=${EVAL_JOBS:-4}
+deadline=${TRAIN_DEADLINE_S:-0}
+mkdir -p "$out"
+out=$(cd "$out" && pwd)
+# A fresh job store and results each time (the store is rewritten too).
+rm -rf "$out"/jobs.db* "$out/runs" "$out/sweeps" "$out/eval" "$out/replicate.log"
+log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$out/replicate.log"; }
+
+log "store: $episodes episodes, 128x128, simulator geometry teacher (64-d)"
+"$bin/sgwam-dataset" synth --out "$out/store" --episodes "$episodes" --image-size 128 \
+  --geometry-teacher 64 --overwrite >"$out/synth.txt"
+cache=$(sed -n 's/^teacher cache: \([^ ]*\) .*/\1/p' "$out/synth.txt")
+[ -n "$cache" ] || { log "no teacher cache in synth output"; exit 1; }
+
+port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
+grpc=127.0.0.1:$(port)
+export SGWAM_ADDR=http://$grpc SGWAM_AUTH_TOKEN=replicate-$$
+pids=()
+trap 'kill "${pids[@]}" 2>/dev/null || true' EXIT
+"$bin/sgwam-coordinator" --grpc-addr "$grpc" --http-addr 127.0.0.1:$(port) \
+  --database-url "sqlite://$out/jobs.db?mode=rwc" --output-root "$out/runs" \
+  >"$out/coordinator.log" 2>&1 &
+pids+=($!)
+for rank in $(seq 1 "$workers"); do
+  "$bin/sgwam-worker" --coordinator "$SGWAM_ADDR" --device "$device" --threads "$threads" >"$out/worker-$rank.log" 2>&1 &
+  pids+=($!)
+done
+until "$bin/sgwam" list >/dev/null 2>&1; do sleep 0.5; done
+log "coordinator on $grpc, $workers workers ($device, $threads threads each)"
+
+# One base job for every trial.
+base() {
+  cat <<EOF
+base:
+  name: $1
+  world_size: 1
+  device: $device
+  checkpoint_every: $steps
+  dataset_url: $out/store
+  teacher_cache_url: $cache
+  training:
+    backbone_preset: tiny
+    n_dynamics_tokens: 8
+    geometry_enabled: true
+    world_model_enabled: true
+    null_actions: false
+    lambda_geo: 0.1
+    lambda_pred: 0.1
+    lr_vlm: 3.0e-4
+    lr_modules: 5.0e-4
+    lr_action_expert: 1.0e-3
+    warmup_steps: $((steps / 20 > 0 ? steps / 20 : 1))
+    total_steps: $steps
+    batch_size: $batch
+    seed: 0
+  overrides:
+    model.geometry.teacher_dim: "64"
+    data.image_size: "128"
+    data.threads: "2"
+EOF
+}
+mkdir -p "$out/sweeps"
+sweep_file() { # name, concurrency, parameters (YAML lines)
+  {
+    printf 'name: %s\nmethod: grid\nparameters:\n%s\nmax_concurrent_trials: %s\n' "$1" "$3" "$2"
+    printf 'objective_metric: loss/act\nobjective_goal: minimize\n'
+    base "replication-$1"
+  } >"$out/sweeps/$1.yaml"
+}
+sweep_file modules 4 '  - path: geometry_enabled
+    values: [false, true]
+  - path: world_model_enabled
+    values: [false, true]'
+sweep_file tokens 3 '  - path: n_dynamics_tokens
+    values: [1, 4, 16]'
+sweep_file null_action 1 '  - path: null_actions
+    values: [true]'
+
+sweeps=(modules tokens null_action)
+ids=()
+for name in "${sweeps[@]}"; do
+  "$bin/sgwam" sweep submit "$out/sweeps/$name.yaml" | tee "$out/sweeps/$name.submitted"
+  ids+=("$(sed -n 's/^submitted sweep \([^ ]*\) .*/\1/p' "$out/sweeps/$name.submitted")")
+done
+log "sweeps ${ids[*]}: $steps steps each, batch $batch"
+started=$(date +%s)
+while "$bin/sgwam" sweep list | awk 'NR > 1 && $3 == "running" {found = 1} END {exit !found}'; do
+  if [ "$deadline" -gt 0 ] && [ $(($(date +%s) - started)) -gt "$deadline" ]; then
+    log "sweeps still running after ${deadline}s: cancelling"
+    for id in "${ids[@]}"; do "$bin/sgwam" sweep cancel "$id" >/dev/null || true; done
+    break
+  fi
+  sleep 5
+done
+log "sweeps ended after $(($(date +%s) - started)) s"
+for i in "${!ids[@]}"; do
+  "$bin/sgwam" sweep show "${ids[$i]}" >"$out/sweeps/${sweeps[$i]}.txt"
+  "$bin/sgwam" sweep export "${ids[$i]}" >"$out/sweeps/${sweeps[$i]}.csv"
+done
+kill "${pids[@]}" 2>/dev/null || true
+wait "${pids[@]}" 2>/dev/null || true
+pids=()
+python3 scripts/replication_table.py variants "$out" >"$out/variants.tsv"
+
+# Closed-loop evaluation: every trial, then the random-weight floor of the full model.
+mkdir -p "$out/eval"
+running=0
+evaluate() { # name, checkpoint, extra args...
+  local name=$1 checkpoint=$2
+  shift 2
+  "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --episodes-per-task "$eval_episodes" \
+    --tasks-per-suite "$eval_tasks" --max-steps "$eval_max_steps" --out "$out/eval/$name" "$@" >"$out/eval/$name.txt" 2>&1 || log "eval $name failed"
+}
+full=""
+while IFS=$'\t' read -r name job checkpoint; do
+  [ "$name" = "SG-WAM" ] && full=$checkpoint
+  [ -n "$checkpoint" ] || { log "$name (job $job): no checkpoint"; continue; }
+  evaluate "$name" "$checkpoint" &
+  running=$((running + 1))
+  if [ "$running" -ge "$eval_jobs" ]; then wait -n; running=$((running - 1)); fi
+done < <(tail -n +2 "$out/variants.tsv")
+[ -n "$full" ] && evaluate random "$full" --random-weights &
+wait
+log "evaluation done"
+python3 scripts/replication_table.py table "$out" >"$out/replication.md"
+cat "$out/replication.md"

@@ -1,0 +1,123 @@
+#!/usr/bin/env python3
+"""Tables of scripts/replicate-ablations.sh.
+
+    replication_table.py variants OUT_DIR   # name, job id, final checkpoint of every trial (TSV)
+    replication_table.py table OUT_DIR      # the success-rate and loss tables (Markdown)
+
+`variants` names each trial from its swept values (sweeps/*.csv, `sgwam sweep export`) and
+finds the last checkpoint the worker wrote under runs/job-<id>. `table` reads each trial's
+eval/<name>/eval.json (`sgwam-policy eval`) and eval/random/eval.json (the floor).
+"""
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+SUITES = ["spatial", "object", "goal", "long", "all"]
+LOSSES = ["loss/act", "loss/geo", "loss/pred"]
+
+
+def truthy(text):
+    return text.strip().lower() == "true"
+
+
+def trial_name(sweep, row):
+    """The variant a trial is, in the paper's terms."""
+    if sweep == "modules":
+        geo, wm = truthy(row["geometry_enabled"]), truthy(row["world_model_enabled"])
+        return {
+            (True, True): "SG-WAM",
+            (False, True): "no geo",
+            (True, False): "no WM",
+            (False, False): "neither",
+        }[(geo, wm)]
+    if sweep == "tokens":
+        return f"N_q={row['n_dynamics_tokens']}"
+    if sweep == "null_action":
+        return "null-action"
+    raise ValueError(f"unknown sweep {sweep}")
+
+
+def trials(out):
+    """(sweep, name, row) of every trial, in the order the paper's tables list them."""
+    found = []
+    for sweep in ["modules", "tokens", "null_action"]:
+        path = out / "sweeps" / f"{sweep}.csv"
+        if not path.exists():
+            continue
+        with path.open() as f:
+            for row in csv.DictReader(f):
+                found.append((sweep, trial_name(sweep, row), row))
+    order = ["SG-WAM", "no geo", "no WM", "neither", "N_q=1", "N_q=4", "N_q=16", "null-action"]
+    return sorted(found, key=lambda t: order.index(t[1]) if t[1] in order else len(order))
+
+
+def last_checkpoint(out, job_id):
+    runs = sorted((out / "runs" / f"job-{job_id}").glob("**/step-*"))
+    runs = [r for r in runs if r.is_dir() and not r.name.endswith(".tmp")]
+    return str(runs[-1]) if runs else ""
+
+
+def variants(out):
+    print("name\tjob\tcheckpoint")
+    for _, name, row in trials(out):
+        print(f"{name}\t{row['job_id']}\t{last_checkpoint(out, row['job_id'])}")
+
+
+def rates(path):
+    """suite -> rate dict for the nominal (unperturbed) episodes of one eval.json."""
+    if not path.exists():
+        return None
+    data = json.loads(path.read_text())
+    return {suite: rate for perturbation, suite, rate in data["rates"] if perturbation == "none"}
+
+
+def cell(rate):
+    if rate is None:
+        return "n/a"
+    return (
+        f"{100 * rate['rate']:.0f}% [{100 * rate['low']:.0f}, {100 * rate['high']:.0f}] "
+        f"(n={rate['episodes']})"
+    )
+
+
+def table(out):
+    print("| variant | N_q | geo | WM | actions | " + " | ".join(SUITES) + " |")
+    print("|---|---|---|---|---|" + "---|" * len(SUITES))
+    loss_rows = []
+    for sweep, name, row in trials(out):
+        config = {
+            "N_q": row.get("n_dynamics_tokens", "8"),
+            "geo": "off" if row.get("geometry_enabled") == "false" else "on",
+            "WM": "off" if row.get("world_model_enabled") == "false" else "on",
+            "actions": "null" if truthy(row.get("null_actions", "false")) else "real",
+        }
+        if config["WM"] == "off":
+            config["actions"] = "-"
+        measured = rates(out / "eval" / name / "eval.json") or {}
+        cells = [cell(measured.get(suite)) for suite in SUITES]
+        print(f"| {name} | " + " | ".join(config.values()) + " | " + " | ".join(cells) + " |")
+        losses = [row.get(f"final {loss}", "") for loss in LOSSES]
+        loss_rows.append((name, row["job_id"], row["state"], row["step"], losses))
+    floor = rates(out / "eval" / "random" / "eval.json")
+    if floor is not None:
+        cells = [cell(floor.get(suite)) for suite in SUITES]
+        print("| SG-WAM, random weights | 8 | - | - | - | " + " | ".join(cells) + " |")
+    print()
+    print("| variant | job | state | steps | " + " | ".join(f"final {l}" for l in LOSSES) + " |")
+    print("|---|---|---|---|" + "---|" * len(LOSSES))
+    for name, job, state, step, losses in loss_rows:
+        shown = [f"{float(v):.4f}" if v else "-" for v in losses]
+        print(f"| {name} | {job} | {state} | {step} | " + " | ".join(shown) + " |")
+
+
+def main():
+    if len(sys.argv) != 3 or sys.argv[1] not in ("variants", "table"):
+        sys.exit(__doc__)
+    out = Path(sys.argv[2])
+    {"variants": variants, "table": table}[sys.argv[1]](out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,103 @@
+//! `scripts/replicate-ablations.sh` end to end at toy scale: the real coordinator and two CPU
+//! workers run its three sweeps (module ablation, token count, null-action), every trial is
+//! evaluated closed loop with a random-weight floor, and `replication.md` tabulates them.
+//!
+//! Checked against what the trials really did: every trial succeeded at the step budget, the
+//! switched-off modules report no loss (no `loss/geo` without geometry, no `loss/pred`
+//! without the world model), each final checkpoint exists, and every evaluation ran the
+//! requested episodes on all four suites.
+
+use std::path::Path;
+use std::process::Command;
+
+use sgwam_tests::cluster::binary;
+
+const VARIANTS: [&str; 8] = [
+    "SG-WAM",
+    "no geo",
+    "no WM",
+    "neither",
+    "N_q=1",
+    "N_q=4",
+    "N_q=16",
+    "null-action",
+];
+
+#[test]
+fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let out = std::env::temp_dir().join(format!("sgwam-replication-{}", std::process::id()));
+    let bin = binary("sgwam-coordinator").parent().unwrap().to_path_buf();
+    let status = Command::new(root.join("scripts/replicate-ablations.sh"))
+        .arg(&out)
+        .envs([
+            ("BIN", bin.to_str().unwrap()),
+            ("DEVICE", "cpu"),
+            ("STEPS", "3"),
+            ("BATCH", "2"),
+            ("WORKERS", "2"),
+            ("THREADS", "1"),
+            ("EPISODES", "8"),
+            ("EVAL_EPISODES", "2"),
+            ("EVAL_TASKS", "1"),
+            ("EVAL_MAX_STEPS", "6"),
+            ("EVAL_JOBS", "2"),
+        ])
+        .status()
+        .expect("running scripts/replicate-ablations.sh");
+    assert!(status.success(), "the script failed; see {}", out.display());
+
+    let variants = std::fs::read_to_string(out.join("variants.tsv")).unwrap();
+    let rows: Vec<Vec<&str>> = variants
+        .lines()
+        .skip(1)
+        .map(|l| l.split('\t').collect())
+        .collect();
+    let names: Vec<&str> = rows.iter().map(|r| r[0]).collect();
+    assert_eq!(names, VARIANTS);
+    for row in &rows {
+        assert!(
+            row[2].ends_with("step-00000003")
+                && Path::new(row[2]).join("online.safetensors").exists(),
+            "{row:?}"
+        );
+        let eval: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join("eval").join(row[0]).join("eval.json")).unwrap(),
+        )
+        .unwrap();
+        // 4 suites x 1 task x 2 episodes.
+        assert_eq!(eval["episodes"].as_array().unwrap().len(), 8, "{}", row[0]);
+    }
+    assert!(out.join("eval/random/eval.json").exists());
+
+    let table = std::fs::read_to_string(out.join("replication.md")).unwrap();
+    for name in VARIANTS {
+        let rate_row = table
+            .lines()
+            .find(|l| l.starts_with(&format!("| {name} | ")))
+            .unwrap_or_else(|| panic!("no row for {name}:\n{table}"));
+        assert_eq!(rate_row.matches("(n=2)").count(), 4, "{rate_row}");
+        assert!(rate_row.contains("(n=8)"), "{rate_row}");
+    }
+    assert!(table.contains("| SG-WAM, random weights |"), "{table}");
+    // The loss table: every trial succeeded at 3 steps, with exactly its modules' losses.
+    for name in VARIANTS {
+        let loss_row: Vec<&str> = table
+            .lines()
+            .filter(|l| l.starts_with(&format!("| {name} | ")))
+            .nth(1)
+            .unwrap_or_else(|| panic!("no loss row for {name}:\n{table}"))
+            .split('|')
+            .map(str::trim)
+            .collect();
+        // ["", name, job, state, steps, act, geo, pred, ""]
+        assert_eq!(loss_row[3], "succeeded", "{loss_row:?}");
+        assert_eq!(loss_row[4], "3", "{loss_row:?}");
+        assert_ne!(loss_row[5], "-", "{loss_row:?}");
+        let geo = !matches!(name, "no geo" | "neither");
+        let wm = !matches!(name, "no WM" | "neither");
+        assert_eq!(loss_row[6] != "-", geo, "{loss_row:?}");
+        assert_eq!(loss_row[7] != "-", wm, "{loss_row:?}");
+    }
+    std::fs::remove_dir_all(&out).ok();
+}
