@@ -89,13 +89,21 @@ def import_official(path):
 
 
 def official_commit(path):
-    try:
+    """The checkout's commit, or its COMMIT file's. Only a repository rooted at `path` counts:
+    a copy inside another repository (an ignored folder of this project, say) would report
+    that repository's HEAD."""
+    def git(*args):
         return subprocess.check_output(
-            ["git", "-C", path, "rev-parse", "HEAD"], stderr=subprocess.DEVNULL, text=True
+            ["git", "-C", path, *args], stderr=subprocess.DEVNULL, text=True
         ).strip()
+
+    try:
+        if os.path.realpath(git("rev-parse", "--show-toplevel")) == os.path.realpath(path):
+            return git("rev-parse", "HEAD")
     except (OSError, subprocess.CalledProcessError):
-        marker = os.path.join(path, "COMMIT")
-        return open(marker).read().strip() if os.path.exists(marker) else "unknown"
+        pass
+    marker = os.path.join(path, "COMMIT")
+    return open(marker).read().strip() if os.path.exists(marker) else "unknown"
 
 
 def build_small(official):
