@@ -351,7 +351,8 @@ async fn a_job_runs_to_success_with_metrics_and_checkpoints() {
     assert_eq!(first.accepted, 120);
     assert!(first.stop.is_none());
     worker.report_metrics(&assignment, 61..=100).await;
-    for step in [50, 100] {
+    // The report at 100 says retention deleted step 25's checkpoint.
+    for (step, retired_steps) in [(25, vec![]), (50, vec![]), (100, vec![25])] {
         let request = ReportCheckpointRequest {
             worker_id: worker.worker_id.clone(),
             job_id: job.job_id.clone(),
@@ -359,9 +360,23 @@ async fn a_job_runs_to_success_with_metrics_and_checkpoints() {
             step,
             uri: format!("{}/ckpt/{step:010}", assignment.output_url),
             metrics: [("loss/total".to_string(), 0.1)].into(),
+            retired_steps,
         };
         worker.client.report_checkpoint(request).await.unwrap();
     }
+    // A report cannot retire the checkpoint it reports.
+    let request = ReportCheckpointRequest {
+        worker_id: worker.worker_id.clone(),
+        job_id: job.job_id.clone(),
+        run_id: 0,
+        step: 100,
+        uri: format!("{}/ckpt/{:010}", assignment.output_url, 100),
+        metrics: Default::default(),
+        retired_steps: vec![100],
+    };
+    let refused = worker.client.report_checkpoint(request).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::InvalidArgument);
+    assert!(refused.message().contains("retired_steps"), "{refused:?}");
     worker
         .report_state(&assignment, RunState::Succeeded, "")
         .await;
@@ -447,7 +462,8 @@ async fn a_job_runs_to_success_with_metrics_and_checkpoints() {
         .checkpoints;
     assert_eq!(
         checkpoints.iter().map(|c| c.step).collect::<Vec<_>>(),
-        [50, 100]
+        [50, 100],
+        "step 25 was retired"
     );
     assert_eq!(checkpoints[1].metrics["loss/total"], 0.1);
 
@@ -605,6 +621,9 @@ async fn a_gang_of_two_rendezvous_and_a_lost_worker_restarts_the_job() {
     assert!(answer.ready && answer.payload == vec![7; 128]);
 
     // Rank 1 keeps heartbeating, rank 0 goes silent: its loss fails the run and stops rank 1.
+    // Only this test's beats, which name the run, keep rank 1 alive: a background idle beat
+    // after the stop order would release it (and the loss's reason with it) before they ask.
+    rank1.go_silent();
     rank0.go_silent();
     rank1
         .report_state(&rank1_assignment, RunState::Running, "")

@@ -306,18 +306,22 @@ fn call() -> impl Strategy<Value = Call> {
             run(),
             small_u64(),
             text(),
-            prop::collection::hash_map(text(), number(), 0..4)
+            prop::collection::hash_map(text(), number(), 0..4),
+            prop::collection::vec(small_u64(), 0..4)
         )
-            .prop_map(|((worker_id, job_id, run_id), step, uri, metrics)| {
-                Call::ReportCheckpoint(ReportCheckpointRequest {
-                    worker_id,
-                    job_id,
-                    run_id,
-                    step,
-                    uri,
-                    metrics,
-                })
-            }),
+            .prop_map(
+                |((worker_id, job_id, run_id), step, uri, metrics, retired_steps)| {
+                    Call::ReportCheckpoint(ReportCheckpointRequest {
+                        worker_id,
+                        job_id,
+                        run_id,
+                        step,
+                        uri,
+                        metrics,
+                        retired_steps,
+                    })
+                }
+            ),
         (run(), small_u32(), any::<i32>(), text(), any::<i32>()).prop_map(
             |((worker_id, job_id, run_id), rank, state, reason, kind)| {
                 Call::ReportState(ReportRunStateRequest {
@@ -383,7 +387,7 @@ fn fields_of(call: &Call) -> &'static [&'static str] {
         Call::Register(..) => &["worker_id", "capabilities"],
         Call::Heartbeat(_) | Call::Assignments(_) => &["worker_id", "job_id"],
         Call::ReportMetrics(_) => &["worker_id", "job_id", "points"],
-        Call::ReportCheckpoint(_) => &["worker_id", "job_id", "step", "uri"],
+        Call::ReportCheckpoint(_) => &["worker_id", "job_id", "step", "uri", "retired_steps"],
         Call::ReportState(_) => &["worker_id", "job_id", "state", "reason", "failure_kind"],
         Call::Publish(_) => &["worker_id", "job_id", "payload"],
         Call::Rendezvous(_) => &["worker_id", "job_id", "rank"],

@@ -85,8 +85,14 @@ impl Reporter {
         self.lock().points.extend(points);
     }
 
-    /// Queues the record of a checkpoint rank 0 wrote.
-    pub fn queue_checkpoint(&self, step: u64, dir: &Path, metrics: &StepMetrics) {
+    /// Queues the record of a checkpoint rank 0 wrote, with the steps retention deleted.
+    pub fn queue_checkpoint(
+        &self,
+        step: u64,
+        dir: &Path,
+        metrics: &StepMetrics,
+        retired_steps: Vec<u64>,
+    ) {
         let request = ReportCheckpointRequest {
             worker_id: self.worker_id.clone(),
             job_id: self.assignment.job_id.clone(),
@@ -94,6 +100,7 @@ impl Reporter {
             step,
             uri: format!("file://{}", dir.display()),
             metrics: metrics.scalars().into_iter().collect(),
+            retired_steps,
         };
         self.lock().checkpoints.push_back(request);
     }

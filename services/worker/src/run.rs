@@ -71,6 +71,8 @@ enum Report {
         step: u64,
         dir: PathBuf,
         metrics: StepMetrics,
+        /// Steps retention deleted after this checkpoint was written.
+        retired: Vec<u64>,
     },
 }
 
@@ -211,8 +213,13 @@ async fn train(
                     last_sent = Instant::now();
                 }
             }
-            Report::Checkpoint { step, dir, metrics } => {
-                reporter.queue_checkpoint(step, &dir, &metrics);
+            Report::Checkpoint {
+                step,
+                dir,
+                metrics,
+                retired,
+            } => {
+                reporter.queue_checkpoint(step, &dir, &metrics, retired);
                 reporter.flush_once().await;
                 last_sent = Instant::now();
             }
@@ -428,11 +435,13 @@ impl RunHooks for ChannelHooks {
         step: u64,
         dir: &Path,
         metrics: &StepMetrics,
+        retired: &[u64],
     ) -> anyhow::Result<()> {
         let _ = self.sender.send(Report::Checkpoint {
             step,
             dir: dir.to_path_buf(),
             metrics: metrics.clone(),
+            retired: retired.to_vec(),
         });
         Ok(())
     }

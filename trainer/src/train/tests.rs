@@ -255,9 +255,8 @@ fn retention_keeps_the_latest_and_the_best_checkpoints() {
     };
     let mut trainer = Trainer::new(config, Device::Cpu).unwrap();
     let mut sink = MemorySink::default();
-    trainer
-        .run(&mut sink, Some(&root), &mut super::NoHooks)
-        .unwrap();
+    let mut hooks = RetiredSteps::default();
+    trainer.run(&mut sink, Some(&root), &mut hooks).unwrap();
     let best = sink
         .records
         .iter()
@@ -273,6 +272,12 @@ fn retention_keeps_the_latest_and_the_best_checkpoints() {
         .map(|(step, _)| step)
         .collect();
     assert_eq!(kept, expected, "best step by loss/total is {best}");
+    // The hooks heard of every checkpoint and of each deletion, so a listing built from
+    // them (the coordinator's) holds exactly what is on disk.
+    assert_eq!(hooks.written, [1, 2, 3, 4, 5, 6]);
+    let mut listed = hooks.written.clone();
+    listed.retain(|step| !hooks.retired.contains(step));
+    assert_eq!(listed, expected);
     // Nothing hidden is left behind, and every survivor is valid.
     let names: Vec<String> = std::fs::read_dir(&root)
         .unwrap()
@@ -283,6 +288,27 @@ fn retention_keeps_the_latest_and_the_best_checkpoints() {
         read_checkpoint(&dir).unwrap();
     }
     let _ = std::fs::remove_dir_all(&root);
+}
+
+/// Hooks that record every checkpoint written and every step retired.
+#[derive(Default)]
+struct RetiredSteps {
+    written: Vec<u64>,
+    retired: Vec<u64>,
+}
+
+impl super::RunHooks for RetiredSteps {
+    fn on_checkpoint(
+        &mut self,
+        step: u64,
+        _dir: &std::path::Path,
+        _metrics: &crate::train::StepMetrics,
+        retired: &[u64],
+    ) -> anyhow::Result<()> {
+        self.written.push(step);
+        self.retired.extend_from_slice(retired);
+        Ok(())
+    }
 }
 
 #[test]

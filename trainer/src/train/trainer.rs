@@ -80,11 +80,14 @@ pub trait RunHooks {
         StepControl::Continue
     }
 
+    /// A checkpoint was committed at `dir`; `retired` are the steps whose checkpoints
+    /// retention then deleted.
     fn on_checkpoint(
         &mut self,
         _step: u64,
         _dir: &Path,
         _metrics: &StepMetrics,
+        _retired: &[u64],
     ) -> anyhow::Result<()> {
         Ok(())
     }
@@ -328,8 +331,11 @@ impl Trainer {
             {
                 let dir = self.save_checkpoint(root)?;
                 tracing::info!(step = self.step, dir = %dir.display(), "checkpoint written");
-                hooks.on_checkpoint(self.step, &dir, &metrics)?;
-                self.retire_checkpoints(root)?;
+                // The new checkpoint is reported even when retention fails, then the error.
+                let retired = self.retire_checkpoints(root);
+                let retired_steps = retired.as_deref().unwrap_or(&[]);
+                hooks.on_checkpoint(self.step, &dir, &metrics, retired_steps)?;
+                retired?;
             }
             if control == StepControl::Stop {
                 sink.flush()?;
@@ -354,8 +360,9 @@ impl Trainer {
         Ok(writer.commit()?)
     }
 
-    /// Applies `train.checkpoint_retention` under `root` after a commit.
-    fn retire_checkpoints(&self, root: &Path) -> anyhow::Result<()> {
+    /// Applies `train.checkpoint_retention` under `root` after a commit; returns the steps
+    /// it deleted.
+    fn retire_checkpoints(&self, root: &Path) -> anyhow::Result<Vec<u64>> {
         let policy = &self.config.train.checkpoint_retention;
         let metric = policy.keep_best.as_ref().map(|best| best.metric.as_str());
         let removed = apply_retention(root, policy, |dir| {
@@ -364,7 +371,7 @@ impl Trainer {
         if !removed.is_empty() {
             tracing::info!(?removed, "retired checkpoints");
         }
-        Ok(())
+        Ok(removed)
     }
 
     /// Restores everything a checkpoint holds; continuing then gives the same parameters as

@@ -17,6 +17,9 @@ use crate::error::{CoordinatorError, CoordinatorResult};
 use crate::ids::{JobId, RunId, WorkerId};
 use crate::job_state::{JobEvent, JobState};
 use crate::membership::{Capabilities, StopKind, StopOrder};
+
+/// Retired steps one checkpoint report may name (retention deletes a few at a time).
+const MAX_RETIRED_STEPS: usize = 1024;
 use crate::restart::{FailureKind, RunFailure};
 use crate::store::{CheckpointRow, JobRecord, JobUpdate, MetricSample};
 
@@ -239,17 +242,33 @@ impl Coordinator {
         Ok((written, stop_for(&state, &report.worker_id, &job)))
     }
 
-    /// Records a checkpoint rank 0 wrote.
+    /// Records a checkpoint rank 0 wrote and forgets the ones retention deleted after it.
     pub async fn report_checkpoint(
         &self,
         report: RunReport,
         step: u64,
         uri: String,
         metrics: BTreeMap<String, f64>,
+        retired_steps: Vec<u64>,
     ) -> CoordinatorResult<CheckpointRow> {
         check_step("step", step)?;
         if uri.is_empty() || uri.len() > 2048 {
             return Err(CoordinatorError::invalid("uri", "must be 1 to 2048 bytes"));
+        }
+        if retired_steps.len() > MAX_RETIRED_STEPS {
+            return Err(CoordinatorError::invalid(
+                "retired_steps",
+                format!("at most {MAX_RETIRED_STEPS} a report"),
+            ));
+        }
+        if retired_steps.contains(&step) {
+            return Err(CoordinatorError::invalid(
+                "retired_steps",
+                "must not hold the step being reported",
+            ));
+        }
+        for &retired in &retired_steps {
+            check_step("retired_steps", retired)?;
         }
         let job = self.current_run(&report).await?;
         let checkpoint = CheckpointRow {
@@ -262,6 +281,12 @@ impl Coordinator {
         };
         self.store.upsert_checkpoint(&checkpoint).await?;
         tracing::info!(job_id = %job.id, run_id = job.run_id, step, uri = %checkpoint.uri, "checkpoint recorded");
+        if !retired_steps.is_empty() {
+            self.store
+                .delete_checkpoints(job.id, &retired_steps)
+                .await?;
+            tracing::info!(job_id = %job.id, ?retired_steps, "retired checkpoints forgotten");
+        }
         self.publish(job.id);
         Ok(checkpoint)
     }

@@ -175,7 +175,13 @@ impl WorkerService for WorkerApi {
         let metrics = request.metrics.into_iter().collect();
         let row = self
             .coordinator
-            .report_checkpoint(report, request.step, request.uri, metrics)
+            .report_checkpoint(
+                report,
+                request.step,
+                request.uri,
+                metrics,
+                request.retired_steps,
+            )
             .await
             .map_err(status_of)?;
         Ok(Response::new(ReportCheckpointResponse {

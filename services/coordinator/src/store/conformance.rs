@@ -478,6 +478,28 @@ async fn checkpoints_round_trip(store: &dyn JobStore) {
         store.list_checkpoints(job_id, Some(1)).await.unwrap(),
         [checkpoint(1, 150)]
     );
+    // Retired steps are forgotten for every run of this job only; unknown steps are no error.
+    let other = insert(store, "checkpoints-other", 0).await;
+    store
+        .upsert_checkpoint(&CheckpointRow {
+            job_id: other,
+            ..checkpoint(0, 100)
+        })
+        .await
+        .unwrap();
+    store
+        .delete_checkpoints(job_id, &[100, 150, 999])
+        .await
+        .unwrap();
+    let left: Vec<u64> = store
+        .list_checkpoints(job_id, None)
+        .await
+        .unwrap()
+        .iter()
+        .map(|c| c.step)
+        .collect();
+    assert_eq!(left, [200]);
+    assert_eq!(store.list_checkpoints(other, None).await.unwrap().len(), 1);
 }
 
 async fn counts_by_state(store: &dyn JobStore) {

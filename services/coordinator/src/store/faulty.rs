@@ -169,6 +169,11 @@ impl JobStore for FaultyStore {
         self.inner.upsert_checkpoint(checkpoint).await
     }
 
+    async fn delete_checkpoints(&self, job_id: JobId, steps: &[u64]) -> StoreResult<()> {
+        self.check()?;
+        self.inner.delete_checkpoints(job_id, steps).await
+    }
+
     async fn list_checkpoints(
         &self,
         job_id: JobId,

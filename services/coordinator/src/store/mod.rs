@@ -270,6 +270,9 @@ pub trait JobStore: Send + Sync + 'static {
     async fn metric_points(&self, query: &PointQuery) -> StoreResult<Vec<Point>>;
     /// Records a checkpoint (idempotent per job, run and step).
     async fn upsert_checkpoint(&self, checkpoint: &CheckpointRow) -> StoreResult<()>;
+    /// Forgets the records of the job's checkpoints at these steps, of any run: retention
+    /// deleted their directories (one directory per step, whichever run wrote it last).
+    async fn delete_checkpoints(&self, job_id: JobId, steps: &[u64]) -> StoreResult<()>;
     /// Checkpoints of a job (optionally of one run), by step then run.
     async fn list_checkpoints(
         &self,

@@ -596,6 +596,20 @@ impl JobStore for SqlJobStore {
         Ok(())
     }
 
+    async fn delete_checkpoints(&self, job_id: JobId, steps: &[u64]) -> StoreResult<()> {
+        const SQL: &str = "DELETE FROM checkpoints WHERE job_id = $1 AND step = $2";
+        for &step in steps {
+            on_pool!(self, pool => {
+                sqlx::query(SQL)
+                    .bind(job_id.0)
+                    .bind(step as i64)
+                    .execute(pool)
+                    .await?;
+            });
+        }
+        Ok(())
+    }
+
     async fn list_checkpoints(
         &self,
         job_id: JobId,

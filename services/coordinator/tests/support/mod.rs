@@ -356,6 +356,7 @@ impl FakeWorker {
             step,
             uri: checkpoint_uri(&assignment.job_id, step),
             metrics: Default::default(),
+            retired_steps: Vec::new(),
         };
         self.client.report_checkpoint(request).await.unwrap();
     }
