@@ -21,7 +21,8 @@
 # THREADS (libtorch threads a worker, default cores / WORKERS), EPISODES (store, 400),
 # EVAL_EPISODES (per task, 5), EVAL_TASKS (per suite, 10), EVAL_MAX_STEPS (per episode, 400),
 # EVAL_JOBS (evaluations at once, 4), TRAIN_DEADLINE_S (give up
-# waiting for the sweeps after this long, default none).
+# waiting for the sweeps after this long, default none), EVAL (0: stop after training, with
+# OUT_DIR/variants.tsv naming every trial's final checkpoint, to evaluate elsewhere).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: scripts/replicate-ablations.sh OUT_DIR}
@@ -38,6 +39,7 @@ eval_tasks=${EVAL_TASKS:-10}
 eval_max_steps=${EVAL_MAX_STEPS:-400}
 eval_jobs=${EVAL_JOBS:-4}
 deadline=${TRAIN_DEADLINE_S:-0}
+run_eval=${EVAL:-1}
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
 # A fresh job store and results each time (the store is rewritten too).
@@ -139,6 +141,10 @@ kill "${pids[@]}" 2>/dev/null || true
 wait "${pids[@]}" 2>/dev/null || true
 pids=()
 python3 scripts/replication_table.py variants "$out" >"$out/variants.tsv"
+if [ "$run_eval" = 0 ]; then
+  log "trained; evaluation left to the caller (EVAL=0)"
+  exit 0
+fi
 
 # Closed-loop evaluation: every trial, then the random-weight floor of the full model.
 mkdir -p "$out/eval"
