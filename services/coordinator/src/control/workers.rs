@@ -17,11 +17,11 @@ use crate::error::{CoordinatorError, CoordinatorResult};
 use crate::ids::{JobId, RunId, WorkerId};
 use crate::job_state::{JobEvent, JobState};
 use crate::membership::{Capabilities, StopKind, StopOrder};
+use crate::restart::{FailureKind, RunFailure};
+use crate::store::{CheckpointRow, JobRecord, JobUpdate, MetricSample};
 
 /// Retired steps one checkpoint report may name (retention deletes a few at a time).
 const MAX_RETIRED_STEPS: usize = 1024;
-use crate::restart::{FailureKind, RunFailure};
-use crate::store::{CheckpointRow, JobRecord, JobUpdate, MetricSample};
 
 /// Most points one ReportMetrics call may carry.
 pub const MAX_POINTS_PER_REPORT: usize = 10_000;
