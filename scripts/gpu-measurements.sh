@@ -1,0 +1,126 @@
+#!/usr/bin/env bash
+# Every GPU figure the open issues ask for, in one run on a GPU machine, stage by stage:
+#
+#   bench    the full-size training step (#7): ours at batch 12 and 16 with activation
+#            checkpointing off and on the decoder, batch 32 with it on, then the PyTorch
+#            reference at 12 and 16 (bench/pytorch_reference/sgwam_step.py), same card
+#   teacher  our VGGT-1B teacher against the official implementation (#5), batches 8 and 32
+#            (scripts/teacher-gpu-bench.sh)
+#   rep      the ablation replication's training (#11): scripts/replicate-ablations.sh with
+#            DEVICE=cuda, 8 trials at once, its STEPS calibrated by a short run of the same
+#            sweeps to fill the time left; every trial's policy exported for evaluation
+#            elsewhere (WORK_DIR/policies, index.txt names them)
+#
+#   scripts/gpu-measurements.sh BIN_DIR OFFICIAL_VGGT_DIR WORK_DIR [STAGES]
+#
+# BIN_DIR holds release binaries built on the dev machine (they find the GPU machine's
+# libtorch through LD_LIBRARY_PATH, set here from its torch package). STAGES: comma-separated,
+# default bench,teacher,rep. LIMIT_S (default 560): the whole run's time; each stage's
+# timeout is cut from it, so a stage that runs long costs only itself. PACK_TO: when set,
+# every finished stage is packed there as <stage>.tar.gz at once (what a time-limited remote
+# call gets back even when a later stage is killed); files over 15 MB are split.
+# The rep stage's scale: REP_DEVICE (cuda), REP_WORKERS (8), REP_EPISODES (800),
+# REP_CALIBRATION_STEPS (100), REP_MIN_STEPS (200: fewer and it trains nothing).
+set -uo pipefail
+cd "$(dirname "$0")/.."
+bin=$(cd "${1:?usage: BIN_DIR OFFICIAL_VGGT_DIR WORK_DIR [STAGES]}" && pwd)
+official=${2:?official vggt checkout}
+work=${3:?work dir}
+stages=,${4:-bench,teacher,rep},
+limit=${LIMIT_S:-560}
+t0=$(date +%s)
+elapsed() { echo $(($(date +%s) - t0)); }
+left() { echo $((limit - $(elapsed))); }
+log() { echo "[$(elapsed)s] $*"; }
+mkdir -p "$work"
+work=$(cd "$work" && pwd)
+pack() {
+  [ -n "${PACK_TO:-}" ] || return 0
+  tar -czf "$work/$1.tar.gz" -C "$work" "$1"
+  if [ "$(stat -c %s "$work/$1.tar.gz")" -gt 15000000 ]; then
+    split -b 15M "$work/$1.tar.gz" "$PACK_TO/$1.tar.gz.part-"
+  else
+    cp "$work/$1.tar.gz" "$PACK_TO/"
+  fi
+  log "packed $1"
+}
+
+torch_lib=$(python3 -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))')
+export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+# cudarc opens libnccl.so; the nvidia-nccl wheel ships only libnccl.so.2.
+nccl=$(python3 -c 'import os, nvidia.nccl as n; print(os.path.join(list(n.__path__)[0], "lib"))' 2>/dev/null || true)
+if [ -n "$nccl" ]; then
+  mkdir -p "$work/nccl" && ln -sf "$nccl/libnccl.so.2" "$work/nccl/libnccl.so"
+  export LD_LIBRARY_PATH="$work/nccl:$nccl:$LD_LIBRARY_PATH"
+fi
+export PYTHONUNBUFFERED=1
+env_info() {
+  python3 -c 'import torch, transformers; print("torch", torch.__version__, "transformers", transformers.__version__, torch.cuda.get_device_name())'
+  nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader
+  echo "cores $(nproc)"
+}
+
+if [[ $stages == *,bench,* ]]; then
+  out=$work/bench
+  mkdir -p "$out"
+  env_info 2>&1 | tee "$out/env.txt"
+  log "bench: ours"
+  timeout $((limit * 37 / 100)) "$bin/sgwam-trainer" bench --device cuda --precision bf16 --batch 12,16 \
+    --warmup 2 --steps 4 --checkpointing off,decoder --json-out "$out/ours.jsonl" >"$out/ours.txt" 2>&1
+  echo "rc=$?" >>"$out/ours.txt"
+  if [ "$(elapsed)" -lt $((limit / 3)) ]; then
+    timeout 50 "$bin/sgwam-trainer" bench --device cuda --precision bf16 --batch 32 --warmup 1 --steps 3 \
+      --checkpointing decoder --json-out "$out/ours_b32.jsonl" >"$out/ours_b32.txt" 2>&1
+    echo "rc=$?" >>"$out/ours_b32.txt"
+  fi
+  log "bench: PyTorch reference"
+  timeout $((limit * 30 / 100)) python3 bench/pytorch_reference/sgwam_step.py --device cuda --dtype bf16 \
+    --batch 12 16 --warmup 2 --steps 4 --instruction-tokens 47 --json-out "$out/torch.json" >"$out/torch.txt" 2>&1
+  echo "rc=$?" >>"$out/torch.txt"
+  tail -30 "$out/ours.txt" "$out/torch.txt"
+  pack bench
+fi
+
+if [[ $stages == *,teacher,* ]]; then
+  log "teacher"
+  budget=$(($(left) - 15 < 110 ? $(left) - 15 : 110))
+  TEACHER_BATCHES=8,32 timeout "$budget" scripts/teacher-gpu-bench.sh "$bin/sgwam-trainer" "$official" \
+    "$work/teacher" 2>&1 | tail -30
+  pack teacher
+fi
+
+if [[ $stages == *,rep,* ]]; then
+  # Synth and start (~40 s a replicate run, twice), calibration, export and packing.
+  if [ "$(left)" -lt 240 ]; then
+    log "rep: $(left) s left, too little"
+    exit 0
+  fi
+  rep=$work/rep
+  settings=(BIN="$bin" DEVICE="${REP_DEVICE:-cuda}" WORKERS="${REP_WORKERS:-8}" THREADS=2 BATCH=32
+    EPISODES="${REP_EPISODES:-800}" EVAL=0)
+  calibration_steps=${REP_CALIBRATION_STEPS:-100}
+  log "rep: calibration, $calibration_steps steps"
+  env "${settings[@]}" STEPS=$calibration_steps scripts/replicate-ablations.sh "$rep/calibration" >"$work/calibration.log" 2>&1
+  took=$(sed -n 's/.*sweeps ended after \([0-9]*\) s/\1/p' "$rep/calibration/replicate.log")
+  train_s=$(($(left) - 100))
+  steps=$((calibration_steps * train_s / (${took:-0} > 0 ? took : 1)))
+  steps=$((steps >= 100 ? steps / 10 * 10 : steps))
+  log "rep: $calibration_steps steps took ${took:-?} s; $steps steps for ${train_s} s" | tee "$work/calibration.txt"
+  if [ "$steps" -lt "${REP_MIN_STEPS:-200}" ]; then
+    log "rep: too few steps"
+    exit 0
+  fi
+  env "${settings[@]}" STEPS=$steps TRAIN_DEADLINE_S=$((train_s + 30)) \
+    timeout $((train_s + 60)) scripts/replicate-ablations.sh "$rep/out" 2>&1 | tail -20
+  policies=$work/policies
+  mkdir -p "$policies"
+  tail -n +2 "$rep/out/variants.tsv" | while IFS=$'\t' read -r name job checkpoint; do
+    [ -n "$checkpoint" ] || continue
+    slug=$(echo "$name" | tr -c 'A-Za-z0-9_\n-' '_')
+    "$bin/sgwam-trainer" export --checkpoint "$checkpoint" --out "$policies/$slug" >/dev/null 2>&1 &&
+      echo "$name -> $slug ($(basename "$checkpoint"))"
+  done | tee "$policies/index.txt"
+  cp -r "$rep/out/sweeps" "$rep/out/variants.tsv" "$rep/out/replicate.log" "$work/calibration.txt" "$policies/"
+  pack policies
+fi
+log "done"
