@@ -20,8 +20,10 @@
 # cuda), STEPS (per trial, default 2000), BATCH (16), WORKERS (8: every trial at once),
 # THREADS (libtorch threads a worker, default cores / WORKERS), EPISODES (store, 400),
 # EVAL_EPISODES (per task, 5), EVAL_TASKS (per suite, 10), EVAL_MAX_STEPS (per episode, 400),
-# EVAL_JOBS (evaluations at once, 4), TRAIN_DEADLINE_S (give up
-# waiting for the sweeps after this long, default none), EVAL (0: stop after training, with
+# EVAL_JOBS (evaluations at once, default cores / 4, at least 1; each gets cores / EVAL_JOBS
+# libtorch threads; on the 2-core dev VM two evaluations at once got through 15x fewer tasks
+# than one after the other), TRAIN_DEADLINE_S (give up waiting for the sweeps after this long,
+# default none), EVAL (0: stop after training, with
 # OUT_DIR/variants.tsv naming every trial's final checkpoint, to evaluate elsewhere).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -37,7 +39,8 @@ episodes=${EPISODES:-400}
 eval_episodes=${EVAL_EPISODES:-5}
 eval_tasks=${EVAL_TASKS:-10}
 eval_max_steps=${EVAL_MAX_STEPS:-400}
-eval_jobs=${EVAL_JOBS:-4}
+eval_jobs=${EVAL_JOBS:-$(((cores / 4) > 0 ? cores / 4 : 1))}
+eval_threads=$(((cores / eval_jobs) > 0 ? cores / eval_jobs : 1))
 deadline=${TRAIN_DEADLINE_S:-0}
 run_eval=${EVAL:-1}
 mkdir -p "$out"
@@ -152,7 +155,7 @@ running=0
 evaluate() { # name, checkpoint, extra args...
   local name=$1 checkpoint=$2
   shift 2
-  "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --episodes-per-task "$eval_episodes" \
+  OMP_NUM_THREADS=$eval_threads "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --episodes-per-task "$eval_episodes" \
     --tasks-per-suite "$eval_tasks" --max-steps "$eval_max_steps" --out "$out/eval/$name" "$@" >"$out/eval/$name.txt" 2>&1 || log "eval $name failed"
 }
 full=""
