@@ -434,11 +434,18 @@ async fn a_coordinator_killed_and_restarted_mid_job_loses_nothing() {
         .unwrap()
         .into_inner()
         .checkpoints;
+    // Retention (the default keeps the last 2) deleted the earlier ones, and the listing
+    // forgot them: it offers exactly the checkpoints on disk.
     let steps: Vec<u64> = checkpoints.iter().map(|c| c.step).collect();
-    assert_eq!(
-        steps,
-        (1..=STEPS / EVERY).map(|n| n * EVERY).collect::<Vec<_>>()
-    );
+    assert_eq!(steps, [STEPS - EVERY, STEPS]);
+    for checkpoint in &checkpoints {
+        let dir = checkpoint.uri.trim_start_matches("file://");
+        assert!(
+            std::path::Path::new(dir).join("manifest.json").exists(),
+            "listed but not on disk: {}",
+            checkpoint.uri
+        );
+    }
     let jobs = client
         .list_jobs(ListJobsRequest::default())
         .await
