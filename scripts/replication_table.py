@@ -65,12 +65,13 @@ def variants(out):
         print(f"{name}\t{row['job_id']}\t{last_checkpoint(out, row['job_id'])}")
 
 
-def rates(path):
-    """suite -> rate dict for the nominal (unperturbed) episodes of one eval.json."""
+def rates(path, kind="rates"):
+    """suite -> rate dict for the nominal (unperturbed) episodes of one eval.json; kind is
+    "rates" (success) or "grasp_rates" (grasped a goal object)."""
     if not path.exists():
         return None
     data = json.loads(path.read_text())
-    return {suite: rate for perturbation, suite, rate in data["rates"] if perturbation == "none"}
+    return {suite: rate for perturbation, suite, rate in data.get(kind, []) if perturbation == "none"}
 
 
 def cell(rate):
@@ -83,6 +84,20 @@ def cell(rate):
 
 
 def table(out):
+    print("Success rate:\n")
+    loss_rows = rate_table(out, "rates")
+    print("\nGrasped a goal object (the first sub-task of every task):\n")
+    rate_table(out, "grasp_rates")
+    print()
+    print("| variant | job | state | steps | " + " | ".join(f"final {l}" for l in LOSSES) + " |")
+    print("|---|---|---|---|" + "---|" * len(LOSSES))
+    for name, job, state, step, losses in loss_rows:
+        shown = [f"{float(v):.4f}" if v else "-" for v in losses]
+        print(f"| {name} | {job} | {state} | {step} | " + " | ".join(shown) + " |")
+
+
+def rate_table(out, kind):
+    """Prints one variant-by-suite table of `kind` rates; returns each trial's loss row."""
     print("| variant | N_q | geo | WM | actions | " + " | ".join(SUITES) + " |")
     print("|---|---|---|---|---|" + "---|" * len(SUITES))
     loss_rows = []
@@ -95,21 +110,16 @@ def table(out):
         }
         if config["WM"] == "off":
             config["actions"] = "-"
-        measured = rates(out / "eval" / name / "eval.json") or {}
+        measured = rates(out / "eval" / name / "eval.json", kind) or {}
         cells = [cell(measured.get(suite)) for suite in SUITES]
         print(f"| {name} | " + " | ".join(config.values()) + " | " + " | ".join(cells) + " |")
         losses = [row.get(f"final {loss}", "") for loss in LOSSES]
         loss_rows.append((name, row["job_id"], row["state"], row["step"], losses))
-    floor = rates(out / "eval" / "random" / "eval.json")
+    floor = rates(out / "eval" / "random" / "eval.json", kind)
     if floor is not None:
         cells = [cell(floor.get(suite)) for suite in SUITES]
         print("| SG-WAM, random weights | 8 | - | - | - | " + " | ".join(cells) + " |")
-    print()
-    print("| variant | job | state | steps | " + " | ".join(f"final {l}" for l in LOSSES) + " |")
-    print("|---|---|---|---|" + "---|" * len(LOSSES))
-    for name, job, state, step, losses in loss_rows:
-        shown = [f"{float(v):.4f}" if v else "-" for v in losses]
-        print(f"| {name} | {job} | {state} | {step} | " + " | ".join(shown) + " |")
+    return loss_rows
 
 
 def main():

@@ -71,25 +71,26 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
     assert!(out.join("eval/random/eval.json").exists());
 
     let table = std::fs::read_to_string(out.join("replication.md")).unwrap();
-    for name in VARIANTS {
-        let rate_row = table
-            .lines()
-            .find(|l| l.starts_with(&format!("| {name} | ")))
-            .unwrap_or_else(|| panic!("no row for {name}:\n{table}"));
-        assert_eq!(rate_row.matches("(n=2)").count(), 4, "{rate_row}");
-        assert!(rate_row.contains("(n=8)"), "{rate_row}");
-    }
-    assert!(table.contains("| SG-WAM, random weights |"), "{table}");
-    // The loss table: every trial succeeded at 3 steps, with exactly its modules' losses.
-    for name in VARIANTS {
-        let loss_row: Vec<&str> = table
+    // Two rate tables (success, then grasped a goal object), then the loss table.
+    assert!(table.find("Success rate").unwrap() < table.find("Grasped").unwrap());
+    let rows_of = |name: &str| -> Vec<&str> {
+        table
             .lines()
             .filter(|l| l.starts_with(&format!("| {name} | ")))
-            .nth(1)
-            .unwrap_or_else(|| panic!("no loss row for {name}:\n{table}"))
-            .split('|')
-            .map(str::trim)
-            .collect();
+            .collect()
+    };
+    for name in VARIANTS {
+        let rows = rows_of(name);
+        assert_eq!(rows.len(), 3, "{name}:\n{table}");
+        for rate_row in &rows[..2] {
+            assert_eq!(rate_row.matches("(n=2)").count(), 4, "{rate_row}");
+            assert!(rate_row.contains("(n=8)"), "{rate_row}");
+        }
+    }
+    assert_eq!(rows_of("SG-WAM, random weights").len(), 2, "{table}");
+    // The loss table: every trial succeeded at 3 steps, with exactly its modules' losses.
+    for name in VARIANTS {
+        let loss_row: Vec<&str> = rows_of(name)[2].split('|').map(str::trim).collect();
         // ["", name, job, state, steps, act, geo, pred, ""]
         assert_eq!(loss_row[3], "succeeded", "{loss_row:?}");
         assert_eq!(loss_row[4], "3", "{loss_row:?}");

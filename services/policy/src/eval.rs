@@ -72,6 +72,12 @@ pub struct EpisodeResult {
     pub episode: u32,
     pub success: bool,
     pub steps: u32,
+    /// Whether the gripper ever held an object a goal names: the first sub-task of every
+    /// task, a graded signal where success is rare (a small or young policy).
+    pub grasped: bool,
+    /// Goals that held when the episode ended, of `goals`.
+    pub goals_done: u32,
+    pub goals: u32,
 }
 
 /// Successes over episodes with the Wilson score interval (95 %).
@@ -114,87 +120,110 @@ pub fn wilson_interval(k: u32, n: u32, z: f64) -> (f64, f64) {
     ((centre - half).max(0.0), (centre + half).min(1.0))
 }
 
+/// `(perturbation, suite, rate)` rows; perturbation "none" is the nominal suites, suite
+/// "all" every suite of that perturbation.
+pub type RateRows = Vec<(String, String, Rate)>;
+
 /// Every episode, and the rates per (perturbation, suite).
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
     pub config: EvalConfig,
     pub episodes: Vec<EpisodeResult>,
-    /// `(perturbation, suite, rate)`; perturbation "none" is the nominal suites.
-    pub rates: Vec<(String, String, Rate)>,
+    /// Success rates.
+    pub rates: RateRows,
+    /// Rates of episodes that grasped a goal object ([`EpisodeResult::grasped`]).
+    pub grasp_rates: RateRows,
 }
 
 impl EvalReport {
     fn from_episodes(config: EvalConfig, episodes: Vec<EpisodeResult>) -> Self {
-        let mut keys: Vec<(String, String)> = Vec::new();
-        for e in &episodes {
-            let key = (e.perturbation.clone(), e.suite.clone());
-            if !keys.contains(&key) {
-                keys.push(key);
-            }
-        }
-        let rate_of = |filter: &dyn Fn(&EpisodeResult) -> bool| {
-            let chosen: Vec<&EpisodeResult> = episodes.iter().filter(|e| filter(e)).collect();
-            Rate::new(
-                chosen.iter().filter(|e| e.success).count() as u32,
-                chosen.len() as u32,
-            )
-        };
-        let mut rates: Vec<(String, String, Rate)> = keys
-            .iter()
-            .map(|(p, s)| {
-                let rate = rate_of(&|e| &e.perturbation == p && &e.suite == s);
-                (p.clone(), s.clone(), rate)
-            })
-            .collect();
-        let mut perturbations: Vec<String> = keys.iter().map(|(p, _)| p.clone()).collect();
-        perturbations.dedup();
-        for p in perturbations {
-            let rate = rate_of(&|e| e.perturbation == p);
-            rates.push((p, "all".into(), rate));
-        }
         Self {
+            rates: rate_rows(&episodes, |e| e.success),
+            grasp_rates: rate_rows(&episodes, |e| e.grasped),
             config,
             episodes,
-            rates,
         }
     }
 
-    /// The rates as a Markdown table, one row per perturbation, one column per suite.
+    /// The success rates as a Markdown table, one row per perturbation, one column per suite.
     pub fn table(&self) -> String {
-        let mut suites: Vec<&str> = Vec::new();
-        let mut rows: Vec<&str> = Vec::new();
-        for (p, s, _) in &self.rates {
-            if !suites.contains(&s.as_str()) {
-                suites.push(s);
-            }
-            if !rows.contains(&p.as_str()) {
-                rows.push(p);
-            }
-        }
-        let mut out = format!("| perturbation | {} |\n", suites.join(" | "));
-        out += &format!("|---|{}\n", "---|".repeat(suites.len()));
-        for row in rows {
-            let cells: Vec<String> = suites
-                .iter()
-                .map(|suite| {
-                    self.rates
-                        .iter()
-                        .find(|(p, s, _)| p == row && s == suite)
-                        .map_or("-".into(), |(_, _, r)| {
-                            format!(
-                                "{:.1}% [{:.1}, {:.1}] (n={})",
-                                100.0 * r.rate,
-                                100.0 * r.low,
-                                100.0 * r.high,
-                                r.episodes
-                            )
-                        })
-                })
-                .collect();
-            out += &format!("| {row} | {} |\n", cells.join(" | "));
-        }
-        out
+        rate_table(&self.rates)
     }
+
+    /// [`Self::table`] of the grasp rates.
+    pub fn grasp_table(&self) -> String {
+        rate_table(&self.grasp_rates)
+    }
+}
+
+/// The rate of episodes where `counts` holds, per (perturbation, suite) in order of first
+/// appearance, then per perturbation over all its suites.
+fn rate_rows(episodes: &[EpisodeResult], counts: impl Fn(&EpisodeResult) -> bool) -> RateRows {
+    let mut keys: Vec<(String, String)> = Vec::new();
+    for e in episodes {
+        let key = (e.perturbation.clone(), e.suite.clone());
+        if !keys.contains(&key) {
+            keys.push(key);
+        }
+    }
+    let rate_of = |filter: &dyn Fn(&EpisodeResult) -> bool| {
+        let chosen: Vec<&EpisodeResult> = episodes.iter().filter(|e| filter(e)).collect();
+        Rate::new(
+            chosen.iter().filter(|e| counts(e)).count() as u32,
+            chosen.len() as u32,
+        )
+    };
+    let mut rates: RateRows = keys
+        .iter()
+        .map(|(p, s)| {
+            let rate = rate_of(&|e| &e.perturbation == p && &e.suite == s);
+            (p.clone(), s.clone(), rate)
+        })
+        .collect();
+    let mut perturbations: Vec<String> = keys.iter().map(|(p, _)| p.clone()).collect();
+    perturbations.dedup();
+    for p in perturbations {
+        let rate = rate_of(&|e| e.perturbation == p);
+        rates.push((p, "all".into(), rate));
+    }
+    rates
+}
+
+/// Rate rows as a Markdown table, one row per perturbation, one column per suite.
+fn rate_table(rates: &RateRows) -> String {
+    let mut suites: Vec<&str> = Vec::new();
+    let mut rows: Vec<&str> = Vec::new();
+    for (p, s, _) in rates {
+        if !suites.contains(&s.as_str()) {
+            suites.push(s);
+        }
+        if !rows.contains(&p.as_str()) {
+            rows.push(p);
+        }
+    }
+    let mut out = format!("| perturbation | {} |\n", suites.join(" | "));
+    out += &format!("|---|{}\n", "---|".repeat(suites.len()));
+    for row in rows {
+        let cells: Vec<String> = suites
+            .iter()
+            .map(|suite| {
+                rates
+                    .iter()
+                    .find(|(p, s, _)| p == row && s == suite)
+                    .map_or("-".into(), |(_, _, r)| {
+                        format!(
+                            "{:.1}% [{:.1}, {:.1}] (n={})",
+                            100.0 * r.rate,
+                            100.0 * r.low,
+                            100.0 * r.high,
+                            r.episodes
+                        )
+                    })
+            })
+            .collect();
+        out += &format!("| {row} | {} |\n", cells.join(" | "));
+    }
+    out
 }
 
 /// Runs every configured episode against `policy`; `progress` is told after each task.
@@ -289,6 +318,7 @@ fn run_task(
         .enumerate()
         .map(|(episode, env)| {
             let (success, steps) = env.outcome.expect("every episode ended");
+            let goals = env.sim.goals().len();
             EpisodeResult {
                 suite: suite.name().into(),
                 perturbation: label.into(),
@@ -296,6 +326,9 @@ fn run_task(
                 episode: episode as u32,
                 success,
                 steps,
+                grasped: env.grasped,
+                goals_done: (0..goals).filter(|&g| env.sim.goal_done(g)).count() as u32,
+                goals: goals as u32,
             }
         })
         .collect())
@@ -310,6 +343,8 @@ struct Episode {
     seed: u64,
     rng: Rng,
     outcome: Option<(bool, u32)>,
+    /// The gripper has held a goal's object.
+    grasped: bool,
 }
 
 impl Episode {
@@ -337,6 +372,7 @@ impl Episode {
             seed,
             rng: Rng::new(derive_seed(&[seed, 0x5E05])),
             outcome: None,
+            grasped: false,
         }
     }
 
@@ -357,6 +393,8 @@ impl Episode {
 
     fn step(&mut self, action: &[f32; 7]) {
         let outcome = self.sim.step(action);
+        let held = self.sim.world().held();
+        self.grasped |= self.sim.goals().iter().any(|g| Some(g.object) == held);
         if outcome.done {
             self.outcome = Some((outcome.success, outcome.steps));
         } else {
@@ -495,6 +533,18 @@ mod tests {
         let all = &report.rates.iter().find(|(_, s, _)| s == "all").unwrap().2;
         assert_eq!(all.episodes, 18);
         assert!(all.rate >= 0.8, "the expert scored {all:?}");
+        let grasped = &report
+            .grasp_rates
+            .iter()
+            .find(|(_, s, _)| s == "all")
+            .unwrap()
+            .2;
+        assert!(grasped.rate >= all.rate, "{grasped:?} vs {all:?}");
+        for e in &report.episodes {
+            assert!(e.goals >= 1 && e.goals_done <= e.goals, "{e:?}");
+            assert_eq!(e.success, e.goals_done == e.goals, "{e:?}");
+            assert!(!e.success || e.grasped, "{e:?}");
+        }
         assert!(
             report
                 .episodes
@@ -523,7 +573,13 @@ mod tests {
         };
         let report = evaluate(&mut Still, &config, |_| {}).unwrap();
         assert_eq!(report.episodes.len(), 2 * 2 * 2 * 2);
-        assert!(report.episodes.iter().all(|e| !e.success && e.steps == 30));
+        assert!(
+            report
+                .episodes
+                .iter()
+                .all(|e| !e.success && !e.grasped && e.steps == 30)
+        );
+        assert!(report.grasp_table().contains("0.0% [0.0, 32.4] (n=8)"));
         let all = report
             .rates
             .iter()

@@ -211,7 +211,11 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     } else {
         "trained weights"
     };
-    let table = report.table();
+    let table = format!(
+        "Success rate:\n\n{}\nGrasped a goal object (the first sub-task):\n\n{}",
+        report.table(),
+        report.grasp_table()
+    );
     println!(
         "{} (step {}, {weights}), {} episodes per task:\n{table}",
         args.policy.checkpoint.display(),
