@@ -2,7 +2,7 @@
 """Tables of scripts/replicate-ablations.sh.
 
     replication_table.py variants OUT_DIR   # name, job id, final checkpoint of every trial (TSV)
-    replication_table.py table OUT_DIR      # the success-rate and loss tables (Markdown)
+    replication_table.py table OUT_DIR      # the success-rate, grasp-rate and loss tables (Markdown)
 
 `variants` names each trial from its swept values (sweeps/*.csv, `sgwam sweep export`) and
 finds the last checkpoint the worker wrote under runs/job-<id>. `table` reads each trial's
@@ -84,24 +84,26 @@ def cell(rate):
 
 
 def table(out):
+    found = trials(out)
     print("Success rate:\n")
-    loss_rows = rate_table(out, "rates")
+    rate_table(out, found, "rates")
     print("\nGrasped a goal object (the first sub-task of every task):\n")
-    rate_table(out, "grasp_rates")
+    rate_table(out, found, "grasp_rates")
     print()
     print("| variant | job | state | steps | " + " | ".join(f"final {l}" for l in LOSSES) + " |")
     print("|---|---|---|---|" + "---|" * len(LOSSES))
-    for name, job, state, step, losses in loss_rows:
+    for _, name, row in found:
+        losses = [row.get(f"final {loss}", "") for loss in LOSSES]
         shown = [f"{float(v):.4f}" if v else "-" for v in losses]
-        print(f"| {name} | {job} | {state} | {step} | " + " | ".join(shown) + " |")
+        head = f"| {name} | {row['job_id']} | {row['state']} | {row['step']} | "
+        print(head + " | ".join(shown) + " |")
 
 
-def rate_table(out, kind):
-    """Prints one variant-by-suite table of `kind` rates; returns each trial's loss row."""
+def rate_table(out, found, kind):
+    """Prints the variant-by-suite table of `kind` rates of the trials `found`, then the floor."""
     print("| variant | N_q | geo | WM | actions | " + " | ".join(SUITES) + " |")
     print("|---|---|---|---|---|" + "---|" * len(SUITES))
-    loss_rows = []
-    for sweep, name, row in trials(out):
+    for _, name, row in found:
         config = {
             "N_q": row.get("n_dynamics_tokens", "8"),
             "geo": "off" if row.get("geometry_enabled") == "false" else "on",
@@ -113,13 +115,10 @@ def rate_table(out, kind):
         measured = rates(out / "eval" / name / "eval.json", kind) or {}
         cells = [cell(measured.get(suite)) for suite in SUITES]
         print(f"| {name} | " + " | ".join(config.values()) + " | " + " | ".join(cells) + " |")
-        losses = [row.get(f"final {loss}", "") for loss in LOSSES]
-        loss_rows.append((name, row["job_id"], row["state"], row["step"], losses))
     floor = rates(out / "eval" / "random" / "eval.json", kind)
     if floor is not None:
         cells = [cell(floor.get(suite)) for suite in SUITES]
         print("| SG-WAM, random weights | 8 | - | - | - | " + " | ".join(cells) + " |")
-    return loss_rows
 
 
 def main():
