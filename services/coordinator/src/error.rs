@@ -21,6 +21,9 @@ pub enum CoordinatorError {
     /// reporting for a run it is not in).
     #[error("{0}")]
     FailedPrecondition(String),
+    /// The coordinator is shutting down; the caller retries against its successor.
+    #[error("the coordinator is shutting down, try again")]
+    ShuttingDown,
     /// The job store failed.
     #[error(transparent)]
     Store(#[from] StoreError),

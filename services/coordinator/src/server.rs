@@ -67,12 +67,32 @@ pub struct RunningCoordinator {
     pub sweeps: Option<Arc<SweepController>>,
     shutdown: Option<oneshot::Sender<()>>,
     grpc_task: Option<JoinHandle<Result<(), tonic::transport::Error>>>,
-    background: Vec<JoinHandle<()>>,
+    /// The scheduling, liveness and sweep loops: stopped after their pass on shutdown.
+    loops: Vec<JoinHandle<()>>,
+    /// The HTTP server, if any: aborted once gRPC has drained.
+    http_task: Option<JoinHandle<()>>,
 }
 
+/// How long a shutdown waits for a loop to finish its pass before aborting it.
+const LOOP_STOP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
 impl RunningCoordinator {
-    /// Stops accepting calls, waits for the gRPC server to drain and stops the loops.
+    /// Shuts down so that a successor on the same store carries on where this one stopped:
+    /// the loops finish their pass and stop (so no run is failed while the heartbeats cannot
+    /// reach a draining server), the assignment streams end, and the gRPC server stops
+    /// accepting calls and drains.
     pub async fn shutdown(mut self) -> Result<(), ServerError> {
+        self.coordinator.begin_shutdown();
+        for mut task in self.loops.drain(..) {
+            if tokio::time::timeout(LOOP_STOP_TIMEOUT, &mut task)
+                .await
+                .is_err()
+            {
+                tracing::warn!(timeout = ?LOOP_STOP_TIMEOUT, "a loop did not finish its pass; aborting it");
+                task.abort();
+            }
+        }
+        self.coordinator.close_streams().await;
         if let Some(shutdown) = self.shutdown.take() {
             let _ = shutdown.send(());
         }
@@ -80,7 +100,7 @@ impl RunningCoordinator {
             Some(task) => task.await.unwrap_or(Ok(())),
             None => Ok(()),
         };
-        for task in self.background.drain(..) {
+        if let Some(task) = self.http_task.take() {
             task.abort();
         }
         Ok(result?)
@@ -89,10 +109,11 @@ impl RunningCoordinator {
 
 impl Drop for RunningCoordinator {
     fn drop(&mut self) {
+        self.coordinator.begin_shutdown();
         if let Some(shutdown) = self.shutdown.take() {
             let _ = shutdown.send(());
         }
-        for task in &self.background {
+        for task in self.loops.iter().chain(&self.http_task) {
             task.abort();
         }
     }
@@ -127,7 +148,6 @@ pub async fn start_with_store(
             "recovered running jobs from the store"
         );
     }
-    let mut background = spawn_background_tasks(&coordinator);
     let sweeps = coordinator.sweep_store().map(|sweep_store| {
         Arc::new(SweepController::new(
             Arc::clone(&coordinator),
@@ -135,10 +155,10 @@ pub async fn start_with_store(
             config.schedule_interval(),
         ))
     });
-    if let Some(sweeps) = &sweeps {
-        background.push(sweeps.spawn_loop());
-    }
 
+    // Bound (and the HTTP server spawned) only once every fallible step below has passed,
+    // so a failed start leaves nothing running.
+    let mut http = None;
     let http_addr = match config.http_addr {
         Some(addr) => {
             let listener = TcpListener::bind(addr)
@@ -152,11 +172,7 @@ pub async fn start_with_store(
                 sweeps.clone(),
                 config.auth_token.as_deref(),
             );
-            background.push(tokio::spawn(serve_http(
-                listener,
-                Arc::clone(&coordinator),
-                dashboard,
-            )));
+            http = Some((listener, dashboard));
             Some(local)
         }
         None => None,
@@ -230,6 +246,13 @@ pub async fn start_with_store(
     let grpc_task = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
         let _ = shutdown_signal.await;
     }));
+    let http_task = http.map(|(listener, dashboard)| {
+        tokio::spawn(serve_http(listener, Arc::clone(&coordinator), dashboard))
+    });
+    let mut loops = spawn_background_tasks(&coordinator);
+    if let Some(sweeps) = &sweeps {
+        loops.push(sweeps.spawn_loop());
+    }
     tracing::info!(%grpc_addr, http_addr = ?http_addr, tls = config.tls.is_some(), "coordinator listening");
     Ok(RunningCoordinator {
         grpc_addr,
@@ -238,7 +261,8 @@ pub async fn start_with_store(
         sweeps,
         shutdown: Some(shutdown),
         grpc_task: Some(grpc_task),
-        background,
+        loops,
+        http_task,
     })
 }
 

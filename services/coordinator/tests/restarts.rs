@@ -346,9 +346,7 @@ async fn a_peer_lost_report_waits_for_its_cause() {
 
 #[tokio::test]
 async fn a_restarted_coordinator_recovers_running_jobs_from_the_store() {
-    let dir = std::env::temp_dir().join(format!("sgwam-recover-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let url = format!("sqlite://{}?mode=rwc", dir.join("jobs.db").display());
+    let (dir, url) = temp_database("recover");
     let mut config = test_config(&url);
     config.heartbeat_timeout_ms = 1_500;
     let first = start(&config).await.unwrap();
@@ -417,6 +415,77 @@ async fn a_restarted_coordinator_recovers_running_jobs_from_the_store() {
         "{restarted:?}"
     );
     third.shutdown().await.unwrap();
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// A coordinator database in a fresh temporary folder (removed by the caller).
+fn temp_database(name: &str) -> (std::path::PathBuf, String) {
+    let dir = std::env::temp_dir().join(format!("sgwam-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let url = format!("sqlite://{}?mode=rwc", dir.join("jobs.db").display());
+    (dir, url)
+}
+
+#[tokio::test]
+async fn a_shutdown_ends_the_streams_at_once_and_hands_running_jobs_to_the_successor() {
+    let (dir, url) = temp_database("handover");
+    let mut config = test_config(&url);
+    // Far beyond the test: a shutdown that drained only once its workers timed out would hang.
+    config.heartbeat_timeout_ms = 600_000;
+    let first = start(&config).await.unwrap();
+    let (mut jobs, workers) = clients(&first);
+    let a = FakeWorker::join(&workers, Some("w-1")).await;
+    let b = FakeWorker::join(&workers, Some("w-2")).await;
+    let job = submit(&mut jobs, job_spec("handover", 2, Some(0))).await;
+    let (mut rank0, mut rank1) = gang_of_two(a, b).await;
+    rank0
+        .worker
+        .report_metrics(&rank0.assignment, 1..=3)
+        .await
+        .unwrap();
+
+    config.grpc_addr = first.grpc_addr;
+    tokio::time::timeout(WAIT, first.shutdown())
+        .await
+        .expect("the shutdown waited on the open assignment streams")
+        .unwrap();
+    rank0.worker.wait_for_stream_end().await;
+    rank1.worker.wait_for_stream_end().await;
+
+    let second = start(&config).await.unwrap();
+    let carried_on = get_job(&mut jobs, &job.job_id).await;
+    assert_eq!(carried_on.state, JobState::Running as i32, "{carried_on:?}");
+    assert_eq!(carried_on.run_id, 0, "{carried_on:?}");
+    rank0
+        .worker
+        .report_metrics(&rank0.assignment, 4..=6)
+        .await
+        .expect("the successor takes the same run's reports");
+    second.shutdown().await.unwrap();
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[tokio::test]
+async fn workers_silent_during_a_shutdown_fail_no_run() {
+    let (dir, url) = temp_database("quiet-shutdown");
+    let mut config = test_config(&url);
+    config.heartbeat_timeout_ms = 300;
+    let running = start(&config).await.unwrap();
+    let (mut jobs, workers) = clients(&running);
+    let a = FakeWorker::join(&workers, Some("w-1")).await;
+    let b = FakeWorker::join(&workers, Some("w-2")).await;
+    let job = submit(&mut jobs, job_spec("quiet", 2, Some(0))).await;
+    let (rank0, rank1) = gang_of_two(a, b).await;
+
+    // A draining server's workers cannot reach it: their silence is not a lost worker.
+    running.coordinator.begin_shutdown();
+    rank0.worker.go_silent();
+    rank1.worker.go_silent();
+    tokio::time::sleep(Duration::from_millis(5 * config.heartbeat_timeout_ms)).await;
+    let kept = get_job(&mut jobs, &job.job_id).await;
+    assert_eq!(kept.state, JobState::Running as i32, "{kept:?}");
+    assert_eq!(kept.run_id, 0, "{kept:?}");
+    running.shutdown().await.unwrap();
     std::fs::remove_dir_all(dir).unwrap();
 }
 

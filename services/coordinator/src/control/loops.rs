@@ -207,16 +207,19 @@ impl Coordinator {
     }
 }
 
-/// Starts the scheduling and liveness loops; abort the handles to stop them.
+/// Starts the scheduling and liveness loops. They end after their current pass once
+/// [`Coordinator::begin_shutdown`] is called (a pass is never cut half-way); aborting the
+/// handles stops them at once.
 pub fn spawn_background_tasks(coordinator: &Arc<Coordinator>) -> Vec<JoinHandle<()>> {
     let scheduling = {
         let coordinator = Arc::clone(coordinator);
         tokio::spawn(async move {
-            loop {
+            while !coordinator.is_stopping() {
                 if let Err(error) = coordinator.schedule_once().await {
                     tracing::error!(%error, "scheduling pass failed");
                 }
                 tokio::select! {
+                    _ = coordinator.stopped() => {}
                     _ = coordinator.scheduler_wakeup.notified() => {}
                     _ = tokio::time::sleep(coordinator.settings.schedule_interval) => {}
                 }
@@ -229,7 +232,10 @@ pub fn spawn_background_tasks(coordinator: &Arc<Coordinator>) -> Vec<JoinHandle<
             let period = (coordinator.settings.heartbeat_interval / 2)
                 .max(std::time::Duration::from_millis(50));
             loop {
-                tokio::time::sleep(period).await;
+                tokio::select! {
+                    _ = coordinator.stopped() => break,
+                    _ = tokio::time::sleep(period) => {}
+                }
                 if let Err(error) = coordinator.check_liveness_once(Instant::now()).await {
                     tracing::error!(%error, "liveness pass failed");
                 }

@@ -18,7 +18,7 @@ use std::collections::{BTreeMap, HashMap, HashSet};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use tokio::sync::{Mutex, Notify, broadcast, mpsc};
+use tokio::sync::{Mutex, Notify, broadcast, mpsc, watch};
 
 use crate::error::{CoordinatorError, CoordinatorResult};
 use crate::ids::{JobId, RunId, WorkerId};
@@ -174,6 +174,8 @@ pub struct Coordinator {
     rendezvous: Rendezvous,
     job_changes: broadcast::Sender<JobId>,
     scheduler_wakeup: Notify,
+    /// Set once when the coordinator begins to shut down; the loops watch it.
+    stopping: watch::Sender<bool>,
     telemetry: Arc<Telemetry>,
 }
 
@@ -208,8 +210,38 @@ impl Coordinator {
             rendezvous: Rendezvous::default(),
             job_changes,
             scheduler_wakeup: Notify::new(),
+            stopping: watch::Sender::new(false),
             telemetry,
         }
+    }
+
+    /// Begins a shutdown: the background loops finish their pass and stop, and no assignment
+    /// stream opens any more. From here on the liveness loop decides nothing: a restart must
+    /// find the running jobs as they were, not failed because their workers' heartbeats
+    /// stopped reaching a draining server. The successor recovers them from the store.
+    pub fn begin_shutdown(&self) {
+        self.stopping.send_replace(true);
+    }
+
+    /// Ends every open assignment stream (after [`Coordinator::begin_shutdown`]), so the gRPC
+    /// server can drain at once; workers reopen their streams against the successor.
+    pub async fn close_streams(&self) {
+        let mut state = self.state.lock().await;
+        let open = state.streams.len();
+        state.streams.clear();
+        tracing::info!(streams = open, "shutting down: assignment streams closed");
+    }
+
+    /// Whether [`Coordinator::begin_shutdown`] was called.
+    pub fn is_stopping(&self) -> bool {
+        *self.stopping.borrow()
+    }
+
+    /// Resolves once a shutdown has begun (at once if it already has).
+    pub async fn stopped(&self) {
+        let mut stopping = self.stopping.subscribe();
+        // The sender lives as long as `self`, so waiting cannot fail.
+        let _ = stopping.wait_for(|stopping| *stopping).await;
     }
 
     /// The settings it runs with.

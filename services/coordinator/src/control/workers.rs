@@ -181,6 +181,11 @@ impl Coordinator {
         worker_id: &WorkerId,
     ) -> CoordinatorResult<mpsc::Receiver<WorkerEvent>> {
         let mut state = self.state.lock().await;
+        // Checked under the lock `begin_shutdown` clears the streams under: a stream opened
+        // after that would keep the draining server alive.
+        if self.is_stopping() {
+            return Err(CoordinatorError::ShuttingDown);
+        }
         let Some(entry) = state.membership.get(worker_id) else {
             return Err(CoordinatorError::UnknownWorker(worker_id.clone()));
         };

@@ -75,6 +75,7 @@ impl From<CoordinatorError> for ApiError {
             CoordinatorError::UnknownWorker(_) | CoordinatorError::FailedPrecondition(_) => {
                 StatusCode::CONFLICT
             }
+            CoordinatorError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             CoordinatorError::Store(store_error) => {
                 tracing::error!(error = %store_error, "job store error");
                 return ApiError {

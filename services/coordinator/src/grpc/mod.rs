@@ -33,6 +33,7 @@ pub fn status_of(error: CoordinatorError) -> Status {
         CoordinatorError::UnknownWorker(_) | CoordinatorError::FailedPrecondition(_) => {
             Status::failed_precondition(error.to_string())
         }
+        CoordinatorError::ShuttingDown => Status::unavailable(error.to_string()),
         CoordinatorError::Store(store_error) => {
             tracing::error!(error = %store_error, "job store error");
             Status::unavailable("job store unavailable, try again")

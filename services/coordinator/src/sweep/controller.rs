@@ -239,7 +239,7 @@ impl SweepController {
         let controller = Arc::clone(self);
         tokio::spawn(async move {
             let mut changes = controller.coordinator.subscribe_job_changes();
-            loop {
+            while !controller.coordinator.is_stopping() {
                 let watched = match controller.run_pass().await {
                     Ok(outcome) => outcome.watched,
                     Err(error) => {
@@ -248,6 +248,7 @@ impl SweepController {
                     }
                 };
                 tokio::select! {
+                    _ = controller.coordinator.stopped() => {}
                     _ = controller.wakeup.notified() => {}
                     _ = tokio::time::sleep(controller.interval) => {}
                     _ = relevant_change(&mut changes, &watched) => {

@@ -255,6 +255,21 @@ impl FakeWorker {
             .expect("event set")
     }
 
+    /// Waits until the coordinator ends the assignment stream (as a shutdown does), skipping
+    /// the events before the end.
+    pub async fn wait_for_stream_end(&mut self) {
+        let stream = self.stream.as_mut().expect("stream open");
+        loop {
+            let message = tokio::time::timeout(WAIT, stream.message())
+                .await
+                .expect("the assignment stream ended in time");
+            if !matches!(message, Ok(Some(_))) {
+                self.stream = None;
+                return;
+            }
+        }
+    }
+
     /// The next assignment (stops of older runs before it are skipped).
     pub async fn assignment(&mut self) -> Assignment {
         loop {
