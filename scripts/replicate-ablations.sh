@@ -11,10 +11,13 @@
 #    same steps, batch, seed and store): the module ablation (geometry x world model, 4 trials,
 #    the full SG-WAM among them), the token count (N_q in {1, 4, 16}; 8 is the full model) and
 #    the null-action variant.
-# 4. Every trial's final checkpoint, and the full model's architecture with random weights (the
+# 4. What each trial's action loss reads: `sgwam-trainer probe` scores its final checkpoint on
+#    a held-out store (other layouts) with every input as recorded, with the images swapped
+#    between samples, and with the instructions swapped.
+# 5. Every trial's final checkpoint, and the full model's architecture with random weights (the
 #    floor), run the four suites closed loop (`sgwam-policy eval`, held-out layouts).
-# 5. scripts/replication_table.py writes OUT_DIR/replication.md: success rates with Wilson
-#    intervals and episode counts, and each trial's final losses.
+# 6. scripts/replication_table.py writes OUT_DIR/replication.md: success and grasp rates with
+#    Wilson intervals and episode counts, each trial's final losses and its probe.
 #
 # Settings (environment): BIN (release binaries, default target/release), DEVICE (cpu or
 # cuda), STEPS (per trial, default 2000), BATCH (16), WORKERS (8: every trial at once),
@@ -23,8 +26,9 @@
 # EVAL_JOBS (evaluations at once, default cores / 4, at least 1; each gets cores / EVAL_JOBS
 # libtorch threads; on the 2-core dev VM two evaluations at once got through 15x fewer tasks
 # than one after the other), TRAIN_DEADLINE_S (give up waiting for the sweeps after this long,
-# default none), EVAL (0: stop after training, with
-# OUT_DIR/variants.tsv naming every trial's final checkpoint, to evaluate elsewhere).
+# default none), PROBE (0: skip the probe), PROBE_EPISODES (held-out store, 40), PROBE_BATCHES
+# (20, of BATCH samples), EVAL (0: stop after training and the probe, with OUT_DIR/variants.tsv
+# naming every trial's final checkpoint, to evaluate elsewhere).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: scripts/replicate-ablations.sh OUT_DIR}
@@ -43,10 +47,13 @@ eval_jobs=${EVAL_JOBS:-$(((cores / 4) > 0 ? cores / 4 : 1))}
 eval_threads=$(((cores / eval_jobs) > 0 ? cores / eval_jobs : 1))
 deadline=${TRAIN_DEADLINE_S:-0}
 run_eval=${EVAL:-1}
+run_probe=${PROBE:-1}
+probe_episodes=${PROBE_EPISODES:-40}
+probe_batches=${PROBE_BATCHES:-20}
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
 # A fresh job store and results each time (the store is rewritten too).
-rm -rf "$out"/jobs.db* "$out/runs" "$out/sweeps" "$out/eval" "$out/replicate.log"
+rm -rf "$out"/jobs.db* "$out/runs" "$out/sweeps" "$out/eval" "$out/probe" "$out/replicate.log"
 log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$out/replicate.log"; }
 
 log "store: $episodes episodes, 128x128, simulator geometry teacher (64-d)"
@@ -144,6 +151,22 @@ kill "${pids[@]}" 2>/dev/null || true
 wait "${pids[@]}" 2>/dev/null || true
 pids=()
 python3 scripts/replication_table.py variants "$out" >"$out/variants.tsv"
+
+# The probe: a held-out store of other layouts (another seed), with its own teacher cache.
+if [ "$run_probe" != 0 ]; then
+  log "probe: held-out store of $probe_episodes episodes, $probe_batches batches a trial"
+  "$bin/sgwam-dataset" synth --out "$out/held-out" --episodes "$probe_episodes" --seed 1 \
+    --image-size 128 --geometry-teacher 64 --overwrite >"$out/held-out.txt"
+  held_cache=$(sed -n 's/^teacher cache: \([^ ]*\) .*/\1/p' "$out/held-out.txt")
+  mkdir -p "$out/probe"
+  while IFS=$'\t' read -r name job checkpoint; do
+    [ -n "$checkpoint" ] || continue
+    "$bin/sgwam-trainer" probe --checkpoint "$checkpoint" --store "$out/held-out" \
+      --teacher-cache "$held_cache" --batches "$probe_batches" --batch-size "$batch" \
+      --device "$device" --json-out "$out/probe/$name.json" >"$out/probe/$name.txt" 2>&1 ||
+      log "probe $name (job $job) failed"
+  done < <(tail -n +2 "$out/variants.tsv")
+fi
 if [ "$run_eval" = 0 ]; then
   log "trained; evaluation left to the caller (EVAL=0)"
   exit 0

@@ -2,11 +2,12 @@
 """Tables of scripts/replicate-ablations.sh.
 
     replication_table.py variants OUT_DIR   # name, job id, final checkpoint of every trial (TSV)
-    replication_table.py table OUT_DIR      # the success-rate, grasp-rate and loss tables (Markdown)
+    replication_table.py table OUT_DIR      # the success-rate, grasp-rate, loss and probe tables (Markdown)
 
 `variants` names each trial from its swept values (sweeps/*.csv, `sgwam sweep export`) and
 finds the last checkpoint the worker wrote under runs/job-<id>. `table` reads each trial's
-eval/<name>/eval.json (`sgwam-policy eval`) and eval/random/eval.json (the floor).
+eval/<name>/eval.json (`sgwam-policy eval`), eval/random/eval.json (the floor) and
+probe/<name>.json (`sgwam-trainer probe`).
 """
 
 import csv
@@ -97,6 +98,28 @@ def table(out):
         shown = [f"{float(v):.4f}" if v else "-" for v in losses]
         head = f"| {name} | {row['job_id']} | {row['state']} | {row['step']} | "
         print(head + " | ".join(shown) + " |")
+    probe_table(out, found)
+
+
+def probe_table(out, found):
+    """What each trial's action loss reads (`sgwam-trainer probe` on the held-out store): the
+    loss as recorded, and its paired change when the images or the instructions are swapped
+    between samples. Printed only when some trial was probed."""
+    probes = {name: out / "probe" / f"{name}.json" for _, name, _ in found}
+    if not any(path.exists() for path in probes.values()):
+        return
+    print("\nWhat the action loss reads (held-out store; mean ± standard error over batches):\n")
+    print("| variant | held-out loss/act | images swapped | instruction swapped |")
+    print("|---|---|---|---|")
+    for name, path in probes.items():
+        if not path.exists():
+            print(f"| {name} | n/a | n/a | n/a |")
+            continue
+        rows = {row["swap"]: row["act"] for row in json.loads(path.read_text())["rows"]}
+        recorded = rows["none"]
+        changes = [rows[swap]["change"] for swap in ("images", "instruction")]
+        cells = [f"{change:+.4f} ± {stderr:.4f}" for change, stderr in changes]
+        print(f"| {name} | {recorded['mean']:.4f} ± {recorded['stderr']:.4f} | " + " | ".join(cells) + " |")
 
 
 def rate_table(out, found, kind):

@@ -1,11 +1,13 @@
 //! `scripts/replicate-ablations.sh` end to end at toy scale: the real coordinator and two CPU
 //! workers run its three sweeps (module ablation, token count, null-action), every trial is
-//! evaluated closed loop with a random-weight floor, and `replication.md` tabulates them.
+//! probed on a held-out store, evaluated closed loop with a random-weight floor, and
+//! `replication.md` tabulates them.
 //!
 //! Checked against what the trials really did: every trial succeeded at the step budget, the
 //! switched-off modules report no loss (no `loss/geo` without geometry, no `loss/pred`
-//! without the world model), each final checkpoint exists, and every evaluation ran the
-//! requested episodes on all four suites.
+//! without the world model), each final checkpoint exists, every probe scored the requested
+//! batches under all three conditions, and every evaluation ran the requested episodes on all
+//! four suites.
 
 use std::path::Path;
 use std::process::Command;
@@ -42,6 +44,8 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
             ("EVAL_TASKS", "1"),
             ("EVAL_MAX_STEPS", "6"),
             ("EVAL_JOBS", "2"),
+            ("PROBE_EPISODES", "4"),
+            ("PROBE_BATCHES", "2"),
         ])
         .status()
         .expect("running scripts/replicate-ablations.sh");
@@ -67,12 +71,29 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
         .unwrap();
         // 4 suites x 1 task x 2 episodes.
         assert_eq!(eval["episodes"].as_array().unwrap().len(), 8, "{}", row[0]);
+        let probe: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join("probe").join(format!("{}.json", row[0]))).unwrap(),
+        )
+        .unwrap();
+        // 2 batches of BATCH = 2 samples, each scored as recorded and with either swap.
+        assert_eq!(
+            (probe["batches"].as_u64(), probe["samples"].as_u64()),
+            (Some(2), Some(4))
+        );
+        let swaps: Vec<&str> = probe["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r["swap"].as_str().unwrap())
+            .collect();
+        assert_eq!(swaps, ["none", "images", "instruction"], "{}", row[0]);
     }
     assert!(out.join("eval/random/eval.json").exists());
 
     let table = std::fs::read_to_string(out.join("replication.md")).unwrap();
-    // Two rate tables (success, then grasped a goal object), then the loss table.
+    // Two rate tables (success, then grasped a goal object), the loss table, the probe table.
     assert!(table.find("Success rate").unwrap() < table.find("Grasped").unwrap());
+    assert!(table.find("Grasped").unwrap() < table.find("What the action loss reads").unwrap());
     let rows_of = |name: &str| -> Vec<&str> {
         table
             .lines()
@@ -81,7 +102,7 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
     };
     for name in VARIANTS {
         let rows = rows_of(name);
-        assert_eq!(rows.len(), 3, "{name}:\n{table}");
+        assert_eq!(rows.len(), 4, "{name}:\n{table}");
         for rate_row in &rows[..2] {
             assert_eq!(rate_row.matches("(n=2)").count(), 4, "{rate_row}");
             assert!(rate_row.contains("(n=8)"), "{rate_row}");
@@ -99,6 +120,14 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
         let wm = !matches!(name, "no WM" | "neither");
         assert_eq!(loss_row[6] != "-", geo, "{loss_row:?}");
         assert_eq!(loss_row[7] != "-", wm, "{loss_row:?}");
+        // The probe row: the held-out loss, then both paired changes, all measured.
+        let probe_row: Vec<&str> = rows_of(name)[3].split('|').map(str::trim).collect();
+        assert_eq!(probe_row.len(), 6, "{probe_row:?}");
+        for cell in &probe_row[2..5] {
+            let (value, stderr) = cell.split_once(" ± ").expect("mean ± standard error");
+            assert!(value.parse::<f64>().unwrap().is_finite(), "{probe_row:?}");
+            assert!(stderr.parse::<f64>().unwrap() >= 0.0, "{probe_row:?}");
+        }
     }
     std::fs::remove_dir_all(&out).ok();
 }

@@ -20,7 +20,7 @@ use crate::sgwam::SgWamPolicy;
 use crate::sgwam::policy::DEPLOYED_WEIGHTS;
 use crate::train::TrainConfig;
 use crate::train::config::DataConfig;
-use crate::train::trainer::{CONFIG_FILE, ONLINE_FILE, copy_into};
+use crate::train::trainer::{ONLINE_FILE, checkpoint_architecture, copy_into};
 
 /// Camera views per request: the main view, then the wrist view (the order of training).
 pub const VIEWS: usize = 2;
@@ -71,11 +71,7 @@ fn checkpoint_policy(
     load_weights: bool,
 ) -> anyhow::Result<(SgWamPolicy, TrainConfig, u64)> {
     let checkpoint = read_checkpoint(dir)?;
-    let config: TrainConfig = serde_json::from_value(checkpoint.json(CONFIG_FILE)?)
-        .with_context(|| format!("{}: {CONFIG_FILE}", checkpoint.dir.display()))?;
-    // The checkpoint holds the VLM's weights: build without reading the original backbone.
-    let backbone = config.model.backbone_config()?;
-    let policy = SgWamPolicy::build(&config.model, backbone, device)?;
+    let (policy, config) = checkpoint_architecture(&checkpoint, device)?;
     if load_weights {
         copy_into(
             &policy.vs.variables(),

@@ -4,6 +4,7 @@ mod bench;
 mod export;
 mod forward;
 mod predict;
+mod probe;
 mod teacher_bench;
 mod train;
 
@@ -28,6 +29,8 @@ enum Command {
     Train(train::TrainArgs),
     /// Predict an action chunk with a checkpoint's deployed policy.
     Predict(predict::PredictArgs),
+    /// How much a checkpoint's losses depend on its images and on its instruction.
+    Probe(probe::ProbeArgs),
     /// Export a checkpoint's deployed policy (VLM + dynamics tokens + action expert).
     Export(export::ExportArgs),
     /// Benchmark the full-size training step: samples/s, phase breakdown, memory, MFU.
@@ -42,6 +45,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(args) => train::run(args),
         Command::Predict(args) => predict::run(args),
         Command::Export(args) => export::run(args),
+        Command::Probe(args) => probe::run(args),
         Command::Bench(args) => bench::run(args),
         Command::TeacherBench(args) => teacher_bench::run(args),
     }

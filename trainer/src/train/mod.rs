@@ -8,6 +8,7 @@ pub mod grad_sync;
 pub mod metrics;
 pub mod phases;
 pub mod prefetch;
+pub mod probe;
 pub mod store_source;
 pub mod trainer;
 

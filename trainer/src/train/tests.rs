@@ -381,3 +381,81 @@ fn bf16_training_follows_fp32_and_resumes_exactly() {
     }
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn the_probe_scores_what_training_scores_and_each_swap_reaches_the_model() {
+    use super::probe::{ConditioningProbe, Swap};
+    use super::trainer::batch_builder;
+
+    let config = small_config(2);
+    let dir = scratch("probe");
+    let mut trainer = Trainer::new(config.clone(), Device::Cpu).unwrap();
+    trainer.train_step().unwrap();
+    trainer.train_step().unwrap();
+    let checkpoint = read_checkpoint(&trainer.save_checkpoint(&dir).unwrap()).unwrap();
+    let samples = default_source(&config, 0, 1)
+        .unwrap()
+        .next_batch(4)
+        .unwrap();
+    assert_eq!(samples.len(), 4);
+    assert!(
+        samples
+            .windows(2)
+            .any(|pair| pair[0].instruction != pair[1].instruction),
+        "the generated episodes' instructions differ"
+    );
+
+    let mut probe = ConditioningProbe::new(
+        &checkpoint,
+        Box::new(FixedSource(samples.clone())),
+        samples.len(),
+        Device::Cpu,
+    )
+    .unwrap();
+    let report = probe.run(2).unwrap();
+    assert_eq!((report.batches, report.samples), (2, 8));
+    // The recorded condition is the trained policy's own loss on those samples.
+    let batch = batch_builder(&config, &trainer.policy)
+        .unwrap()
+        .build(&samples, Device::Cpu)
+        .unwrap();
+    let losses = tch::no_grad(|| trainer.policy.losses(&batch)).unwrap();
+    let recorded = report.row(Swap::None);
+    assert!((recorded.act.mean - losses.act.double_value(&[])).abs() < 1e-6);
+    assert!(
+        (recorded.geo.as_ref().unwrap().mean - losses.geo.unwrap().double_value(&[])).abs() < 1e-6
+    );
+    assert!(
+        (recorded.pred.as_ref().unwrap().mean - losses.pred.unwrap().double_value(&[])).abs()
+            < 1e-6
+    );
+    assert_eq!(
+        recorded.act.stderr, 0.0,
+        "the same batch twice scores the same"
+    );
+    assert_eq!(recorded.act.change, None);
+    // Each swap reaches the model.
+    for swap in [Swap::Images, Swap::Instruction] {
+        let (change, _) = report.row(swap).act.change.unwrap();
+        assert!(
+            change.abs() > 1e-6,
+            "{swap:?} left the action loss unchanged"
+        );
+    }
+
+    // Where every sample has the same instruction, swapping it changes nothing at all.
+    let same: Vec<TrainingSample> = samples
+        .iter()
+        .map(|sample| TrainingSample {
+            instruction: samples[0].instruction.clone(),
+            ..sample.clone()
+        })
+        .collect();
+    let mut probe =
+        ConditioningProbe::new(&checkpoint, Box::new(FixedSource(same)), 4, Device::Cpu).unwrap();
+    let report = probe.run(1).unwrap();
+    assert_eq!(report.same_instruction_donors, 4);
+    assert_eq!(report.row(Swap::Instruction).act.change, Some((0.0, 0.0)));
+    assert!(report.table().contains("| instruction swapped | "));
+    std::fs::remove_dir_all(dir).unwrap();
+}

@@ -171,16 +171,7 @@ impl Trainer {
                     anyhow::anyhow!("the EMA pathway's {missing:?} have no fp32 master")
                 })?;
         }
-        let tokenizer = match &config.model.backbone.pretrained {
-            Some(dir) => QwenTokenizer::from_file(&dir.join("tokenizer.json"))?,
-            None => QwenTokenizer::byte_level(),
-        };
-        let builder = BatchBuilder {
-            tokenizer,
-            image_config: ImageProcessorConfig::default(),
-            image_token_id: policy.backbone.image_token_id,
-            teacher_dim: config.model.geometry.teacher_dim,
-        };
+        let builder = batch_builder(&config, &policy)?;
         let data = DataPipeline::new(
             source,
             builder,
@@ -387,19 +378,7 @@ impl Trainer {
         }
         let state: TrainerState = serde_json::from_value(checkpoint.json(STATE_FILE)?)
             .with_context(|| format!("{}: trainer_state.json", checkpoint.dir.display()))?;
-        copy_into(
-            &self.policy.vs.variables(),
-            &checkpoint.tensor_map(ONLINE_FILE)?,
-            ONLINE_FILE,
-        )?;
-        if let Some(ema) = &self.policy.ema {
-            copy_into(
-                &ema.named_tensors(),
-                &checkpoint.tensor_map(EMA_FILE)?,
-                EMA_FILE,
-            )?;
-            ema.refresh_from_masters();
-        }
+        load_policy_weights(&self.policy, checkpoint)?;
         self.optimizer.load_state(
             &checkpoint.tensor_map(OPTIMIZER_FILE)?,
             state.optimizer_steps,
@@ -421,6 +400,53 @@ impl Trainer {
             last_metrics: self.last_metrics.clone(),
         }
     }
+}
+
+/// The batch builder of `policy` under `config`: the pretrained backbone's tokenizer, or the
+/// embedded byte-level one of the small presets.
+pub fn batch_builder(config: &TrainConfig, policy: &SgWamPolicy) -> anyhow::Result<BatchBuilder> {
+    let tokenizer = match &config.model.backbone.pretrained {
+        Some(dir) => QwenTokenizer::from_file(&dir.join("tokenizer.json"))?,
+        None => QwenTokenizer::byte_level(),
+    };
+    Ok(BatchBuilder {
+        tokenizer,
+        image_config: ImageProcessorConfig::default(),
+        image_token_id: policy.backbone.image_token_id,
+        teacher_dim: config.model.geometry.teacher_dim,
+    })
+}
+
+/// The architecture a checkpoint was trained with, built with fresh weights, and its config.
+/// The checkpoint holds the VLM's weights, so the original backbone is not read.
+pub fn checkpoint_architecture(
+    checkpoint: &Checkpoint,
+    device: Device,
+) -> anyhow::Result<(SgWamPolicy, TrainConfig)> {
+    let config: TrainConfig = serde_json::from_value(checkpoint.json(CONFIG_FILE)?)
+        .with_context(|| format!("{}: {CONFIG_FILE}", checkpoint.dir.display()))?;
+    let backbone = config.model.backbone_config()?;
+    let policy = SgWamPolicy::build(&config.model, backbone, device)?;
+    Ok((policy, config))
+}
+
+/// Copies a checkpoint's online parameters, and its EMA pathway's when the policy has one,
+/// into `policy`.
+pub fn load_policy_weights(policy: &SgWamPolicy, checkpoint: &Checkpoint) -> anyhow::Result<()> {
+    copy_into(
+        &policy.vs.variables(),
+        &checkpoint.tensor_map(ONLINE_FILE)?,
+        ONLINE_FILE,
+    )?;
+    if let Some(ema) = &policy.ema {
+        copy_into(
+            &ema.named_tensors(),
+            &checkpoint.tensor_map(EMA_FILE)?,
+            EMA_FILE,
+        )?;
+        ema.refresh_from_masters();
+    }
+    Ok(())
 }
 
 /// The configured data source for one rank.

@@ -1,0 +1,52 @@
+//! `sgwam-trainer probe`: how much a checkpoint's losses depend on its images and on its
+//! instruction (see [`sgwam_trainer::train::probe`]), on its training data or on a held-out
+//! store.
+
+use std::path::PathBuf;
+
+use clap::Args;
+
+use sgwam_trainer::checkpoint::read_checkpoint;
+use sgwam_trainer::train::probe::{ConditioningProbe, HeldOutStore};
+
+use super::parse_device;
+
+#[derive(Debug, Args)]
+pub struct ProbeArgs {
+    /// A checkpoint directory (`.../checkpoints/step-NNNNNNNN`).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Probe on this store (held-out demonstrations) instead of the training data. Its
+    /// actions are normalised with its own statistics.
+    #[arg(long)]
+    store: Option<String>,
+    /// The teacher-feature cache of `--store`; without it the geometry loss is not scored.
+    #[arg(long, requires = "store")]
+    teacher_cache: Option<String>,
+    #[arg(long, default_value_t = 20)]
+    batches: usize,
+    #[arg(long, default_value_t = 16)]
+    batch_size: usize,
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    json_out: Option<PathBuf>,
+}
+
+pub fn run(args: ProbeArgs) -> anyhow::Result<()> {
+    let device = parse_device(&args.device)?;
+    let checkpoint = read_checkpoint(&args.checkpoint)?;
+    let held_out = args.store.map(|url| HeldOutStore {
+        url,
+        teacher_cache: args.teacher_cache,
+    });
+    let mut probe = ConditioningProbe::with_data(&checkpoint, held_out, args.batch_size, device)?;
+    let report = probe.run(args.batches)?;
+    println!("{}", report.table());
+    if let Some(path) = &args.json_out {
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .map_err(|err| anyhow::anyhow!("writing {}: {err}", path.display()))?;
+    }
+    Ok(())
+}

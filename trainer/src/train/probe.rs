@@ -1,0 +1,402 @@
+//! The conditioning probe: how much a checkpoint's losses depend on what the policy sees and
+//! on what it is told.
+//!
+//! A policy that completes no task may still fit its demonstrations by reading only part of
+//! its input: a multi-task policy that ignores the instruction can move its gripper well and
+//! still never know which object to pick. The probe scores the same batches three ways, with
+//! every sample as recorded, with each sample's views (current and future, and the teacher
+//! features that describe them) replaced by the next sample's in the batch, and with each
+//! sample's instruction replaced by the next sample's. Everything else, the action chunk and
+//! the flow-matching draws (τ, ε come from the sample's own seed), stays with the sample, so
+//! the three scores are paired and their difference is what that input contributes. Nothing
+//! is trained: the losses run under no-grad on the checkpoint's online and EMA parameters.
+
+use serde::Serialize;
+use tch::Device;
+
+use super::config::DataConfig;
+use super::trainer::{
+    SampleSource, batch_builder, checkpoint_architecture, default_source, load_policy_weights,
+};
+use crate::checkpoint::Checkpoint;
+use crate::sgwam::SgWamPolicy;
+use crate::sgwam::batch::{BatchBuilder, TrainingSample};
+
+/// Which input of every sample is replaced by the next sample's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Swap {
+    /// Every sample as recorded.
+    None,
+    /// Both views, now and Δ steps ahead, with their teacher features.
+    Images,
+    /// The instruction.
+    Instruction,
+}
+
+impl Swap {
+    pub const ALL: [Swap; 3] = [Swap::None, Swap::Images, Swap::Instruction];
+
+    /// How a report names the condition.
+    pub fn label(self) -> &'static str {
+        match self {
+            Swap::None => "as recorded",
+            Swap::Images => "images swapped",
+            Swap::Instruction => "instruction swapped",
+        }
+    }
+
+    /// `samples` with this input of sample i taken from sample i + 1 (the last from the
+    /// first).
+    pub fn apply(self, samples: &[TrainingSample]) -> Vec<TrainingSample> {
+        let count = samples.len();
+        (0..count)
+            .map(|i| {
+                let donor = &samples[(i + 1) % count];
+                let mut sample = samples[i].clone();
+                match self {
+                    Swap::None => {}
+                    Swap::Images => {
+                        sample.main_image = donor.main_image.clone();
+                        sample.wrist_image = donor.wrist_image.clone();
+                        sample.future_main_image = donor.future_main_image.clone();
+                        sample.future_wrist_image = donor.future_wrist_image.clone();
+                        sample.teacher_features = donor.teacher_features.clone();
+                    }
+                    Swap::Instruction => sample.instruction = donor.instruction.clone(),
+                }
+                sample
+            })
+            .collect()
+    }
+}
+
+/// The mean of one loss over the probed batches, and its paired change against the samples
+/// as recorded (None for the recorded condition itself).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LossSummary {
+    pub mean: f64,
+    /// Standard error of the mean over batches.
+    pub stderr: f64,
+    /// Mean of (this condition − as recorded) over the same batches, and its standard error.
+    pub change: Option<(f64, f64)>,
+}
+
+/// One condition's losses; a term the model does not have is `None`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ProbeRow {
+    pub swap: Swap,
+    pub act: LossSummary,
+    pub geo: Option<LossSummary>,
+    pub pred: Option<LossSummary>,
+}
+
+/// What [`ConditioningProbe::run`] measured.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ProbeReport {
+    pub batches: usize,
+    pub samples: usize,
+    /// Samples whose donor carries the same instruction: the instruction swap leaves them
+    /// unchanged (tasks repeat within a batch by chance).
+    pub same_instruction_donors: usize,
+    pub rows: Vec<ProbeRow>,
+}
+
+impl ProbeReport {
+    /// The row of one condition.
+    pub fn row(&self, swap: Swap) -> &ProbeRow {
+        self.rows
+            .iter()
+            .find(|row| row.swap == swap)
+            .expect("every condition is probed")
+    }
+
+    /// A Markdown table: each loss as mean ± standard error, with its paired change.
+    pub fn table(&self) -> String {
+        let cell = |summary: &Option<&LossSummary>| match summary {
+            None => "-".to_string(),
+            Some(s) => match s.change {
+                None => format!("{:.4} ± {:.4}", s.mean, s.stderr),
+                Some((change, stderr)) => {
+                    format!(
+                        "{:.4} ± {:.4} ({change:+.4} ± {stderr:.4})",
+                        s.mean, s.stderr
+                    )
+                }
+            },
+        };
+        let mut out =
+            String::from("| inputs | loss/act | loss/geo | loss/pred |\n|---|---|---|---|\n");
+        for row in &self.rows {
+            out.push_str(&format!(
+                "| {} | {} | {} | {} |\n",
+                row.swap.label(),
+                cell(&Some(&row.act)),
+                cell(&row.geo.as_ref()),
+                cell(&row.pred.as_ref()),
+            ));
+        }
+        out.push_str(&format!(
+            "\n{} batches, {} samples ({} with a same-instruction donor); in brackets the paired change against the samples as recorded.\n",
+            self.batches, self.samples, self.same_instruction_donors
+        ));
+        out
+    }
+}
+
+/// A store to probe on instead of the training data: held-out demonstrations.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct HeldOutStore {
+    pub url: String,
+    /// Its teacher-feature cache; without one the geometry loss is not scored.
+    pub teacher_cache: Option<String>,
+}
+
+/// The data the probe reads: `trained` with augmentation off, or `held_out` read like it.
+fn probe_data(trained: DataConfig, held_out: Option<HeldOutStore>) -> DataConfig {
+    match (trained, held_out) {
+        (
+            DataConfig::Store {
+                url,
+                image_size,
+                threads,
+                normalization,
+                mut augmentation,
+                teacher_cache,
+                teacher_sha256,
+            },
+            held_out,
+        ) => {
+            augmentation.photometric = false;
+            augmentation.spatial = false;
+            let (url, teacher_cache, teacher_sha256) = match held_out {
+                Some(store) => (store.url, store.teacher_cache, None),
+                None => (url, teacher_cache, teacher_sha256),
+            };
+            DataConfig::Store {
+                url,
+                image_size,
+                threads,
+                normalization,
+                augmentation,
+                teacher_cache,
+                teacher_sha256,
+            }
+        }
+        (trained @ DataConfig::Synthetic { .. }, None) => trained,
+        (DataConfig::Synthetic { image_size, .. }, Some(store)) => DataConfig::Store {
+            url: store.url,
+            image_size,
+            threads: 1,
+            normalization: Default::default(),
+            augmentation: Default::default(),
+            teacher_cache: store.teacher_cache,
+            teacher_sha256: None,
+        },
+    }
+}
+
+/// A checkpoint's policy, with its batches' source.
+pub struct ConditioningProbe {
+    policy: SgWamPolicy,
+    builder: BatchBuilder,
+    source: Box<dyn SampleSource>,
+    batch_size: usize,
+    device: Device,
+}
+
+impl ConditioningProbe {
+    /// The policy of `checkpoint` (online and EMA parameters) over `source`.
+    pub fn new(
+        checkpoint: &Checkpoint,
+        source: Box<dyn SampleSource>,
+        batch_size: usize,
+        device: Device,
+    ) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            batch_size >= 2,
+            "batch_size: the probe swaps inputs between samples, so it needs at least 2, got {batch_size}"
+        );
+        let (policy, config) = checkpoint_architecture(checkpoint, device)?;
+        load_policy_weights(&policy, checkpoint)?;
+        let builder = batch_builder(&config, &policy)?;
+        Ok(Self {
+            policy,
+            builder,
+            source,
+            batch_size,
+            device,
+        })
+    }
+
+    /// [`Self::new`] over the checkpoint's own training data, or over the store `held_out`
+    /// when given (read with the training data's image size and normalisation mode; the
+    /// action statistics are that store's own). Augmentation is off either way.
+    pub fn with_data(
+        checkpoint: &Checkpoint,
+        held_out: Option<HeldOutStore>,
+        batch_size: usize,
+        device: Device,
+    ) -> anyhow::Result<Self> {
+        let (_, mut config) = checkpoint_architecture(checkpoint, Device::Cpu)?;
+        config.data = probe_data(config.data, held_out);
+        config.train.batch_size = batch_size;
+        let source = default_source(&config, 0, 1)?;
+        Self::new(checkpoint, source, batch_size, device)
+    }
+
+    /// Scores `batches` batches under every [`Swap`].
+    pub fn run(&mut self, batches: usize) -> anyhow::Result<ProbeReport> {
+        anyhow::ensure!(batches >= 1, "batches: must be at least 1");
+        let mut scores: Vec<Vec<BatchLosses>> = vec![Vec::new(); Swap::ALL.len()];
+        let mut samples = 0;
+        let mut same_instruction_donors = 0;
+        for _ in 0..batches {
+            let batch = self.source.next_batch(self.batch_size)?;
+            anyhow::ensure!(
+                batch.len() >= 2,
+                "the data source gave a batch of {} samples; the probe needs at least 2",
+                batch.len()
+            );
+            samples += batch.len();
+            same_instruction_donors += (0..batch.len())
+                .filter(|&i| batch[i].instruction == batch[(i + 1) % batch.len()].instruction)
+                .count();
+            for (slot, swap) in Swap::ALL.iter().enumerate() {
+                scores[slot].push(self.score(&swap.apply(&batch))?);
+            }
+        }
+        let recorded = &scores[0];
+        let rows = Swap::ALL
+            .iter()
+            .zip(&scores)
+            .map(|(&swap, these)| {
+                let paired = swap != Swap::None;
+                let summary = |pick: fn(&BatchLosses) -> Option<f64>| {
+                    summarize(these, recorded, pick, paired)
+                };
+                ProbeRow {
+                    swap,
+                    act: summary(|b| Some(b.act)).expect("every batch has an action loss"),
+                    geo: summary(|b| b.geo),
+                    pred: summary(|b| b.pred),
+                }
+            })
+            .collect();
+        Ok(ProbeReport {
+            batches,
+            samples,
+            same_instruction_donors,
+            rows,
+        })
+    }
+
+    fn score(&self, samples: &[TrainingSample]) -> anyhow::Result<BatchLosses> {
+        let batch = self.builder.build(samples, self.device)?;
+        let losses = tch::no_grad(|| self.policy.losses(&batch))?;
+        Ok(BatchLosses {
+            act: losses.act.double_value(&[]),
+            geo: losses.geo.map(|t| t.double_value(&[])),
+            pred: losses.pred.map(|t| t.double_value(&[])),
+        })
+    }
+}
+
+/// One batch's losses under one condition.
+#[derive(Debug, Clone, Copy)]
+struct BatchLosses {
+    act: f64,
+    geo: Option<f64>,
+    pred: Option<f64>,
+}
+
+/// Mean and standard error of one loss over batches, with the paired change against
+/// `recorded` when `paired`; None when the model has no such loss.
+fn summarize(
+    these: &[BatchLosses],
+    recorded: &[BatchLosses],
+    pick: fn(&BatchLosses) -> Option<f64>,
+    paired: bool,
+) -> Option<LossSummary> {
+    let values: Vec<f64> = these.iter().map(pick).collect::<Option<_>>()?;
+    let change = paired.then(|| {
+        let base: Vec<f64> = recorded.iter().filter_map(pick).collect();
+        let differences: Vec<f64> = values.iter().zip(&base).map(|(a, b)| a - b).collect();
+        mean_and_stderr(&differences)
+    });
+    let (mean, stderr) = mean_and_stderr(&values);
+    Some(LossSummary {
+        mean,
+        stderr,
+        change,
+    })
+}
+
+/// The mean and its standard error (0 for a single value).
+fn mean_and_stderr(values: &[f64]) -> (f64, f64) {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    if values.len() < 2 {
+        return (mean, 0.0);
+    }
+    let variance = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, (variance / n).sqrt())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_held_out_store_replaces_the_training_store_and_augmentation_is_off() {
+        let trained = DataConfig::Store {
+            url: "/data/train".into(),
+            image_size: 128,
+            threads: 3,
+            normalization: sgwam_dataset::Normalization::Q01Q99,
+            augmentation: sgwam_dataset::AugmentationConfig {
+                photometric: true,
+                ..Default::default()
+            },
+            teacher_cache: Some("/data/train/teacher-cache/a".into()),
+            teacher_sha256: Some("ab".into()),
+        };
+        let held_out = HeldOutStore {
+            url: "/data/val".into(),
+            teacher_cache: None,
+        };
+        let DataConfig::Store {
+            url,
+            image_size,
+            normalization,
+            augmentation,
+            teacher_cache,
+            teacher_sha256,
+            ..
+        } = probe_data(trained.clone(), Some(held_out))
+        else {
+            panic!("a store");
+        };
+        assert_eq!((url.as_str(), image_size), ("/data/val", 128));
+        assert_eq!(normalization, sgwam_dataset::Normalization::Q01Q99);
+        assert!(!augmentation.photometric);
+        assert_eq!((teacher_cache, teacher_sha256), (None, None));
+        let DataConfig::Store {
+            url, augmentation, ..
+        } = probe_data(trained, None)
+        else {
+            panic!("a store");
+        };
+        assert_eq!(url, "/data/train");
+        assert!(!augmentation.photometric);
+    }
+
+    #[test]
+    fn the_standard_error_is_that_of_the_mean() {
+        assert_eq!(mean_and_stderr(&[2.0]), (2.0, 0.0));
+        let (mean, stderr) = mean_and_stderr(&[1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(mean, 2.5);
+        // Sample variance 5/3, over n = 4.
+        assert!((stderr - (5.0f64 / 3.0 / 4.0).sqrt()).abs() < 1e-12);
+    }
+}
