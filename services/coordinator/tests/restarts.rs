@@ -9,7 +9,8 @@ mod support;
 use std::sync::Arc;
 use std::time::Duration;
 
-use sgwam_coordinator::server::{start, start_with_store};
+use sgwam_coordinator::config::CoordinatorConfig;
+use sgwam_coordinator::server::{RunningCoordinator, start, start_with_store};
 use sgwam_coordinator::store::faulty::FaultyStore;
 use sgwam_coordinator::store::{JobStore, SqlJobStore};
 use sgwam_proto::v1::*;
@@ -426,18 +427,44 @@ fn temp_database(name: &str) -> (std::path::PathBuf, String) {
     (dir, url)
 }
 
+/// A coordinator on `config` whose two workers (w-1, w-2) run a fresh two-rank job.
+struct RunningGang {
+    coordinator: RunningCoordinator,
+    jobs: Jobs,
+    job: Job,
+    rank0: Member,
+    rank1: Member,
+}
+
+async fn running_gang(config: &CoordinatorConfig, name: &str) -> RunningGang {
+    let coordinator = start(config).await.unwrap();
+    let (mut jobs, workers) = clients(&coordinator);
+    let a = FakeWorker::join(&workers, Some("w-1")).await;
+    let b = FakeWorker::join(&workers, Some("w-2")).await;
+    let job = submit(&mut jobs, job_spec(name, 2, Some(0))).await;
+    let (rank0, rank1) = gang_of_two(a, b).await;
+    RunningGang {
+        coordinator,
+        jobs,
+        job,
+        rank0,
+        rank1,
+    }
+}
+
 #[tokio::test]
 async fn a_shutdown_ends_the_streams_at_once_and_hands_running_jobs_to_the_successor() {
     let (dir, url) = temp_database("handover");
     let mut config = test_config(&url);
     // Far beyond the test: a shutdown that drained only once its workers timed out would hang.
     config.heartbeat_timeout_ms = 600_000;
-    let first = start(&config).await.unwrap();
-    let (mut jobs, workers) = clients(&first);
-    let a = FakeWorker::join(&workers, Some("w-1")).await;
-    let b = FakeWorker::join(&workers, Some("w-2")).await;
-    let job = submit(&mut jobs, job_spec("handover", 2, Some(0))).await;
-    let (mut rank0, mut rank1) = gang_of_two(a, b).await;
+    let RunningGang {
+        coordinator: first,
+        mut jobs,
+        job,
+        mut rank0,
+        mut rank1,
+    } = running_gang(&config, "handover").await;
     rank0
         .worker
         .report_metrics(&rank0.assignment, 1..=3)
@@ -470,12 +497,13 @@ async fn workers_silent_during_a_shutdown_fail_no_run() {
     let (dir, url) = temp_database("quiet-shutdown");
     let mut config = test_config(&url);
     config.heartbeat_timeout_ms = 300;
-    let running = start(&config).await.unwrap();
-    let (mut jobs, workers) = clients(&running);
-    let a = FakeWorker::join(&workers, Some("w-1")).await;
-    let b = FakeWorker::join(&workers, Some("w-2")).await;
-    let job = submit(&mut jobs, job_spec("quiet", 2, Some(0))).await;
-    let (rank0, rank1) = gang_of_two(a, b).await;
+    let RunningGang {
+        coordinator: running,
+        mut jobs,
+        job,
+        rank0,
+        rank1,
+    } = running_gang(&config, "quiet").await;
 
     // A draining server's workers cannot reach it: their silence is not a lost worker.
     running.coordinator.begin_shutdown();

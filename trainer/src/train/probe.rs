@@ -154,46 +154,35 @@ pub struct HeldOutStore {
 
 /// The data the probe reads: `trained` with augmentation off, or `held_out` read like it.
 fn probe_data(trained: DataConfig, held_out: Option<HeldOutStore>) -> DataConfig {
-    match (trained, held_out) {
-        (
-            DataConfig::Store {
-                url,
-                image_size,
-                threads,
-                normalization,
-                mut augmentation,
-                teacher_cache,
-                teacher_sha256,
-            },
-            held_out,
-        ) => {
-            augmentation.photometric = false;
-            augmentation.spatial = false;
-            let (url, teacher_cache, teacher_sha256) = match held_out {
-                Some(store) => (store.url, store.teacher_cache, None),
-                None => (url, teacher_cache, teacher_sha256),
-            };
-            DataConfig::Store {
-                url,
-                image_size,
-                threads,
-                normalization,
-                augmentation,
-                teacher_cache,
-                teacher_sha256,
-            }
-        }
-        (trained @ DataConfig::Synthetic { .. }, None) => trained,
-        (DataConfig::Synthetic { image_size, .. }, Some(store)) => DataConfig::Store {
-            url: store.url,
+    let mut data = match (trained, &held_out) {
+        (DataConfig::Synthetic { image_size, .. }, Some(_)) => DataConfig::Store {
+            url: String::new(),
             image_size,
             threads: 1,
             normalization: Default::default(),
             augmentation: Default::default(),
-            teacher_cache: store.teacher_cache,
+            teacher_cache: None,
             teacher_sha256: None,
         },
+        (trained, _) => trained,
+    };
+    if let DataConfig::Store {
+        url,
+        augmentation,
+        teacher_cache,
+        teacher_sha256,
+        ..
+    } = &mut data
+    {
+        augmentation.photometric = false;
+        augmentation.spatial = false;
+        if let Some(store) = held_out {
+            *url = store.url;
+            *teacher_cache = store.teacher_cache;
+            *teacher_sha256 = None;
+        }
     }
+    data
 }
 
 /// A checkpoint's policy, with its batches' source.
