@@ -16,7 +16,8 @@ use tch::Device;
 
 use super::config::DataConfig;
 use super::trainer::{
-    SampleSource, batch_builder, checkpoint_architecture, default_source, load_policy_weights,
+    SampleSource, batch_builder, checkpoint_architecture, checkpoint_config, default_source,
+    load_policy_weights,
 };
 use crate::checkpoint::Checkpoint;
 use crate::sgwam::SgWamPolicy;
@@ -227,7 +228,7 @@ impl ConditioningProbe {
         batch_size: usize,
         device: Device,
     ) -> anyhow::Result<Self> {
-        let (_, mut config) = checkpoint_architecture(checkpoint, Device::Cpu)?;
+        let mut config = checkpoint_config(checkpoint)?;
         config.data = probe_data(config.data, held_out);
         config.train.batch_size = batch_size;
         let source = default_source(&config, 0, 1)?;

@@ -368,8 +368,7 @@ impl Trainer {
     /// Restores everything a checkpoint holds; continuing then gives the same parameters as
     /// a run that never stopped.
     pub fn resume(&mut self, checkpoint: &Checkpoint) -> anyhow::Result<()> {
-        let saved: TrainConfig = serde_json::from_value(checkpoint.json(CONFIG_FILE)?)
-            .with_context(|| format!("{}: config.json", checkpoint.dir.display()))?;
+        let saved = checkpoint_config(checkpoint)?;
         if saved.model != self.config.model {
             bail!(
                 "{} was written by a different model configuration",
@@ -417,14 +416,19 @@ pub fn batch_builder(config: &TrainConfig, policy: &SgWamPolicy) -> anyhow::Resu
     })
 }
 
+/// The training config a checkpoint was written under.
+pub fn checkpoint_config(checkpoint: &Checkpoint) -> anyhow::Result<TrainConfig> {
+    serde_json::from_value(checkpoint.json(CONFIG_FILE)?)
+        .with_context(|| format!("{}: {CONFIG_FILE}", checkpoint.dir.display()))
+}
+
 /// The architecture a checkpoint was trained with, built with fresh weights, and its config.
 /// The checkpoint holds the VLM's weights, so the original backbone is not read.
 pub fn checkpoint_architecture(
     checkpoint: &Checkpoint,
     device: Device,
 ) -> anyhow::Result<(SgWamPolicy, TrainConfig)> {
-    let config: TrainConfig = serde_json::from_value(checkpoint.json(CONFIG_FILE)?)
-        .with_context(|| format!("{}: {CONFIG_FILE}", checkpoint.dir.display()))?;
+    let config = checkpoint_config(checkpoint)?;
     let backbone = config.model.backbone_config()?;
     let policy = SgWamPolicy::build(&config.model, backbone, device)?;
     Ok((policy, config))

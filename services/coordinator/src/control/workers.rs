@@ -181,8 +181,8 @@ impl Coordinator {
         worker_id: &WorkerId,
     ) -> CoordinatorResult<mpsc::Receiver<WorkerEvent>> {
         let mut state = self.state.lock().await;
-        // Checked under the lock `begin_shutdown` clears the streams under: a stream opened
-        // after that would keep the draining server alive.
+        // Checked under the lock `close_streams` takes, and set before it runs: a stream opened
+        // after the close would keep the draining server alive.
         if self.is_stopping() {
             return Err(CoordinatorError::ShuttingDown);
         }
