@@ -11,6 +11,8 @@
 //! the three scores are paired and their difference is what that input contributes. Nothing
 //! is trained: the losses run under no-grad on the checkpoint's online and EMA parameters.
 
+use std::borrow::Cow;
+
 use serde::Serialize;
 use tch::Device;
 
@@ -48,8 +50,11 @@ impl Swap {
     }
 
     /// `samples` with this input of sample i taken from sample i + 1 (the last from the
-    /// first).
-    pub fn apply(self, samples: &[TrainingSample]) -> Vec<TrainingSample> {
+    /// first); the samples themselves, uncopied, for [`Swap::None`].
+    pub fn apply(self, samples: &[TrainingSample]) -> Cow<'_, [TrainingSample]> {
+        if self == Swap::None {
+            return Cow::Borrowed(samples);
+        }
         let count = samples.len();
         (0..count)
             .map(|i| {
@@ -68,7 +73,8 @@ impl Swap {
                 }
                 sample
             })
-            .collect()
+            .collect::<Vec<_>>()
+            .into()
     }
 }
 
@@ -261,10 +267,9 @@ impl ConditioningProbe {
             .iter()
             .zip(&scores)
             .map(|(&swap, these)| {
-                let paired = swap != Swap::None;
-                let summary = |pick: fn(&BatchLosses) -> Option<f64>| {
-                    summarize(these, recorded, pick, paired)
-                };
+                let baseline = (swap != Swap::None).then_some(recorded.as_slice());
+                let summary =
+                    |pick: fn(&BatchLosses) -> Option<f64>| summarize(these, baseline, pick);
                 ProbeRow {
                     swap,
                     act: summary(|b| Some(b.act)).expect("every batch has an action loss"),
@@ -301,15 +306,14 @@ struct BatchLosses {
 }
 
 /// Mean and standard error of one loss over batches, with the paired change against
-/// `recorded` when `paired`; None when the model has no such loss.
+/// `baseline` when given; None when the model has no such loss.
 fn summarize(
     these: &[BatchLosses],
-    recorded: &[BatchLosses],
+    baseline: Option<&[BatchLosses]>,
     pick: fn(&BatchLosses) -> Option<f64>,
-    paired: bool,
 ) -> Option<LossSummary> {
     let values: Vec<f64> = these.iter().map(pick).collect::<Option<_>>()?;
-    let change = paired.then(|| {
+    let change = baseline.map(|recorded| {
         let base: Vec<f64> = recorded.iter().filter_map(pick).collect();
         let differences: Vec<f64> = values.iter().zip(&base).map(|(a, b)| a - b).collect();
         mean_and_stderr(&differences)
