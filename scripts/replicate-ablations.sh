@@ -56,11 +56,19 @@ out=$(cd "$out" && pwd)
 rm -rf "$out"/jobs.db* "$out/runs" "$out/sweeps" "$out/eval" "$out/probe" "$out/replicate.log"
 log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$out/replicate.log"; }
 
+# synth_store DIR EPISODES SEED: a store of scripted demonstrations at 128x128 with the
+# simulator's geometry teacher; prints the teacher cache's URL.
+synth_store() {
+  "$bin/sgwam-dataset" synth --out "$1" --episodes "$2" --seed "$3" --image-size 128 \
+    --geometry-teacher 64 --overwrite >"$1.txt"
+  local cache
+  cache=$(sed -n 's/^teacher cache: \([^ ]*\) .*/\1/p' "$1.txt")
+  [ -n "$cache" ] || { log "no teacher cache in the synth output $1.txt" >&2; exit 1; }
+  echo "$cache"
+}
+
 log "store: $episodes episodes, 128x128, simulator geometry teacher (64-d)"
-"$bin/sgwam-dataset" synth --out "$out/store" --episodes "$episodes" --image-size 128 \
-  --geometry-teacher 64 --overwrite >"$out/synth.txt"
-cache=$(sed -n 's/^teacher cache: \([^ ]*\) .*/\1/p' "$out/synth.txt")
-[ -n "$cache" ] || { log "no teacher cache in synth output"; exit 1; }
+cache=$(synth_store "$out/store" "$episodes" 0)
 
 port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
 grpc=127.0.0.1:$(port)
@@ -155,9 +163,7 @@ python3 scripts/replication_table.py variants "$out" >"$out/variants.tsv"
 # The probe: a held-out store of other layouts (another seed), with its own teacher cache.
 if [ "$run_probe" != 0 ]; then
   log "probe: held-out store of $probe_episodes episodes, $probe_batches batches a trial"
-  "$bin/sgwam-dataset" synth --out "$out/held-out" --episodes "$probe_episodes" --seed 1 \
-    --image-size 128 --geometry-teacher 64 --overwrite >"$out/held-out.txt"
-  held_cache=$(sed -n 's/^teacher cache: \([^ ]*\) .*/\1/p' "$out/held-out.txt")
+  held_cache=$(synth_store "$out/held-out" "$probe_episodes" 1)
   mkdir -p "$out/probe"
   while IFS=$'\t' read -r name job checkpoint; do
     [ -n "$checkpoint" ] || continue
