@@ -136,6 +136,11 @@ fn serve_batches(
             .iter()
             .map(|j| (j.enqueued.elapsed()).as_secs_f64() * 1e3)
             .collect();
+        // Recorded before any reply: a caller that got its answer sees it counted.
+        stats
+            .lock()
+            .expect("the stats lock is never poisoned")
+            .record(latencies.into_iter());
         match result {
             Ok(chunks) => {
                 for (job, actions) in jobs.into_iter().zip(chunks) {
@@ -155,10 +160,6 @@ fn serve_batches(
                 }
             }
         }
-        stats
-            .lock()
-            .expect("the stats lock is never poisoned")
-            .record(latencies.into_iter());
     }
 }
 
