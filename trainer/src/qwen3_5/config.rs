@@ -91,6 +91,10 @@ pub struct TextConfig {
     pub rope_parameters: Option<TextRopeParameters>,
     #[serde(default)]
     pub tie_word_embeddings: Option<bool>,
+    /// Standard deviation of the token embeddings at random initialisation (transformers'
+    /// `initializer_range`). Irrelevant once weights are loaded.
+    #[serde(default = "default_initializer_range")]
+    pub initializer_range: f64,
 }
 
 /// The vision tower (`vision_config`).
@@ -197,6 +201,7 @@ impl Qwen3_5Config {
                     rope_type: "default".into(),
                 }),
                 tie_word_embeddings: Some(true),
+                initializer_range: default_initializer_range(),
             },
             vision_config: VisionConfig {
                 depth: 12,
@@ -257,6 +262,7 @@ impl Qwen3_5Config {
                     rope_type: "default".into(),
                 }),
                 tie_word_embeddings: Some(true),
+                initializer_range: default_initializer_range(),
             },
             vision_config: VisionConfig {
                 depth: 2,
@@ -404,6 +410,12 @@ impl Qwen3_5Config {
                 return Err(invalid(key, format!("must be positive, got {value}")));
             }
         }
+        if !(text.initializer_range.is_finite() && text.initializer_range > 0.0) {
+            return Err(invalid(
+                "text_config.initializer_range",
+                format!("must be a positive number, got {}", text.initializer_range),
+            ));
+        }
         if text.num_attention_heads % text.num_key_value_heads != 0 {
             return Err(invalid(
                 "text_config.num_key_value_heads",
@@ -528,6 +540,10 @@ fn default_true() -> bool {
 fn default_rope_type() -> String {
     "default".into()
 }
+fn default_initializer_range() -> f64 {
+    0.02
+}
+
 fn default_head_dim() -> i64 {
     256
 }

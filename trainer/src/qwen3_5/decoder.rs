@@ -111,7 +111,7 @@ impl TextModel {
             nn::EmbeddingConfig {
                 ws_init: nn::Init::Randn {
                     mean: 0.0,
-                    stdev: 0.02,
+                    stdev: text.initializer_range,
                 },
                 ..Default::default()
             },

@@ -42,6 +42,12 @@ pub struct BackboneConfig {
     pub preset: String,
     /// A Hugging Face Qwen3.5 checkpoint directory to initialise the VLM from.
     pub pretrained: Option<std::path::PathBuf>,
+    /// Standard deviation of a random-init backbone's token embeddings; `None` keeps the
+    /// preset's (transformers' `initializer_range`, 0.02). At 0.02 the tiny preset's text
+    /// enters the decoder about 70 times smaller per element than the merged image tokens of
+    /// its random vision tower; this puts the two on one scale for small-scale experiments
+    /// (docs/replication.md has what it changed). Only for presets, not `pretrained`.
+    pub embedding_init_std: Option<f64>,
 }
 
 impl Default for BackboneConfig {
@@ -49,6 +55,7 @@ impl Default for BackboneConfig {
         Self {
             preset: "tiny".into(),
             pretrained: None,
+            embedding_init_std: None,
         }
     }
 }
@@ -188,7 +195,14 @@ impl SgWamConfig {
     pub fn backbone_config(&self) -> Result<Qwen3_5Config, ModelError> {
         match &self.backbone.pretrained {
             Some(dir) => Qwen3_5Config::from_file(&dir.join("config.json")),
-            None => Ok(Qwen3_5Config::preset(&self.backbone.preset)?.with_byte_tokenizer_ids()),
+            None => {
+                let mut config =
+                    Qwen3_5Config::preset(&self.backbone.preset)?.with_byte_tokenizer_ids();
+                if let Some(std) = self.backbone.embedding_init_std {
+                    config.text_config.initializer_range = std;
+                }
+                Ok(config)
+            }
         }
     }
 
@@ -200,6 +214,21 @@ impl SgWamConfig {
                 "model.n_dynamics_tokens",
                 "must be at least 1".into(),
             ));
+        }
+        if let Some(std) = self.backbone.embedding_init_std {
+            if self.backbone.pretrained.is_some() {
+                return Err(invalid(
+                    "model.backbone.embedding_init_std",
+                    "sets a random initialisation; a pretrained backbone loads its embeddings"
+                        .into(),
+                ));
+            }
+            if !(std.is_finite() && std > 0.0) {
+                return Err(invalid(
+                    "model.backbone.embedding_init_std",
+                    format!("must be a positive number, got {std}"),
+                ));
+            }
         }
         let expert = &self.action_expert;
         for (key, value) in [

@@ -365,3 +365,101 @@ fn activation_checkpointing_gives_the_gradients_of_the_plain_backward() {
         }
     }
 }
+
+/// How much the dynamics-token states change, relative to their size, when only the
+/// instruction's last word changes and when only the images change.
+fn dynamics_state_sensitivity(config: &SgWamConfig) -> (f64, f64) {
+    let policy = policy(config);
+    let base = samples(config, 2);
+    // The last letter replaced, so every token keeps its position.
+    let mut reworded = base[0].clone();
+    let mut text = base[0].instruction.clone();
+    let last = text.pop().unwrap();
+    text.push(if last == 'x' { 'y' } else { 'x' });
+    reworded.instruction = text;
+    let mut other_images = base[1].clone();
+    other_images.instruction = base[0].instruction.clone();
+    let states = |sample: &TrainingSample| {
+        let batch = batch_for(&policy, std::slice::from_ref(sample));
+        tch::no_grad(|| {
+            encode_with_dynamics_tokens(&policy.vlm, &policy.dynamics_tokens, &batch.current)
+                .unwrap()
+                .dynamics_states()
+        })
+    };
+    let reference = states(&base[0]);
+    let relative = |other: &Tensor| {
+        (other - &reference).norm().double_value(&[]) / reference.norm().double_value(&[])
+    };
+    (
+        relative(&states(&reworded)),
+        relative(&states(&other_images)),
+    )
+}
+
+/// Root-mean-square size per element of the decoder's input embeddings at image-token and at
+/// text-token positions (padding excluded).
+fn image_and_text_embedding_rms(config: &SgWamConfig) -> (f64, f64) {
+    let policy = policy(config);
+    let batch = batch_for(&policy, &samples(config, 2));
+    let embeds = tch::no_grad(|| policy.vlm.embed(&batch.current).unwrap().embeds);
+    let ids = &batch.current.input_ids;
+    let image = ids.eq(policy.backbone.image_token_id);
+    let valid = batch.current.attention_mask.to_kind(Kind::Bool);
+    let text = valid.logical_and(&image.logical_not());
+    let rms = |positions: &Tensor| {
+        embeds
+            .masked_select(&positions.unsqueeze(-1).expand_as(&embeds))
+            .square()
+            .mean(Kind::Double)
+            .sqrt()
+            .double_value(&[])
+    };
+    (rms(&image), rms(&text))
+}
+
+#[test]
+fn the_embedding_scale_sets_the_token_table_and_the_preset_keeps_transformers_scale() {
+    let mut unit = SgWamConfig::tiny();
+    unit.backbone.embedding_init_std = Some(1.0);
+    let table = policy(&unit).vlm.language_model.embed_tokens.ws.std(true);
+    assert!((table.double_value(&[]) - 1.0).abs() < 0.05, "{table:?}");
+    let small = SgWamConfig::tiny();
+    let table = policy(&small).vlm.language_model.embed_tokens.ws.std(true);
+    assert!((table.double_value(&[]) - 0.02).abs() < 0.002, "{table:?}");
+    // What the option is for: at 0.02 the text enters the decoder far below the merged image
+    // tokens of the random vision tower (1.40 against 0.0198 per element when measured).
+    let (image_rms, text_rms) = image_and_text_embedding_rms(&small);
+    assert!(image_rms > 10.0 * text_rms, "{image_rms} vs {text_rms}");
+    let (_, unit_text_rms) = image_and_text_embedding_rms(&unit);
+    assert!(
+        unit_text_rms > 0.5 * image_rms,
+        "{unit_text_rms} vs {image_rms}"
+    );
+}
+
+#[test]
+fn dynamics_tokens_see_one_changed_letter_of_the_instruction_from_initialisation() {
+    // The dynamics tokens follow the instruction, and every decoder sublayer reads a
+    // normalised input, so even 0.02-scale token embeddings move their states at once (0.80
+    // of their size for one letter, 0.37 for other images, when measured).
+    for std in [0.02, 1.0] {
+        let mut config = SgWamConfig::tiny();
+        config.backbone.embedding_init_std = Some(std);
+        let (letter, images) = dynamics_state_sensitivity(&config);
+        assert!(letter > 0.1 && images > 0.1, "std {std}: {letter} {images}");
+    }
+}
+
+#[test]
+fn an_embedding_scale_for_a_pretrained_backbone_is_rejected_by_name() {
+    let mut config = SgWamConfig::tiny();
+    config.backbone.embedding_init_std = Some(1.0);
+    config.backbone.pretrained = Some("/models/qwen".into());
+    let err = config.validate().unwrap_err().to_string();
+    assert!(err.contains("model.backbone.embedding_init_std"), "{err}");
+    config.backbone.pretrained = None;
+    config.backbone.embedding_init_std = Some(0.0);
+    let err = config.validate().unwrap_err().to_string();
+    assert!(err.contains("model.backbone.embedding_init_std"), "{err}");
+}
