@@ -28,7 +28,14 @@
 # than one after the other), TRAIN_DEADLINE_S (give up waiting for the sweeps after this long,
 # default none), PROBE (0: skip the probe), PROBE_EPISODES (held-out store, 40), PROBE_BATCHES
 # (20, of BATCH samples), EVAL (0: stop after training and the probe, with OUT_DIR/variants.tsv
-# naming every trial's final checkpoint, to evaluate elsewhere).
+# naming every trial's final checkpoint, to evaluate elsewhere), SWEEPS (which sweeps, default
+# "modules tokens null_action"; `conditioning` is the grid of what makes the small policy read
+# its instruction: token-embedding scale x expert depth x interleaved self-attention, 8 trials),
+# OVERRIDES (comma-separated key=value config overrides for every trial's base job, e.g.
+# model.backbone.embedding_init_std=1.0), CHECKPOINT_EVERY (default STEPS; less keeps a
+# checkpoint of trials that TRAIN_DEADLINE_S cancels), STORE (a store an earlier run wrote, with
+# its synth output beside it as STORE.txt, reused instead of writing OUT_DIR/store), PROBE_JOBS
+# (probes at once, default 1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: scripts/replicate-ablations.sh OUT_DIR}
@@ -50,6 +57,10 @@ run_eval=${EVAL:-1}
 run_probe=${PROBE:-1}
 probe_episodes=${PROBE_EPISODES:-40}
 probe_batches=${PROBE_BATCHES:-20}
+read -r -a sweeps <<<"${SWEEPS:-modules tokens null_action}"
+checkpoint_every=${CHECKPOINT_EVERY:-$steps}
+extra_overrides=${OVERRIDES:-}
+probe_jobs=${PROBE_JOBS:-1}
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
 # A fresh job store and results each time (the store is rewritten too).
@@ -67,8 +78,16 @@ synth_store() {
   echo "$cache"
 }
 
-log "store: $episodes episodes, 128x128, simulator geometry teacher (64-d)"
-cache=$(synth_store "$out/store" "$episodes" 0)
+if [ -n "${STORE:-}" ]; then
+  store=$(cd "$STORE" && pwd)
+  cache=$(sed -n 's/^teacher cache: \([^ ]*\) .*/\1/p' "$STORE.txt")
+  [ -n "$cache" ] || { log "no teacher cache in $STORE.txt" >&2; exit 1; }
+  log "store: $store (reused)"
+else
+  log "store: $episodes episodes, 128x128, simulator geometry teacher (64-d)"
+  store=$out/store
+  cache=$(synth_store "$store" "$episodes" 0)
+fi
 
 port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
 grpc=127.0.0.1:$(port)
@@ -93,8 +112,8 @@ base:
   name: $1
   world_size: 1
   device: $device
-  checkpoint_every: $steps
-  dataset_url: $out/store
+  checkpoint_every: $checkpoint_every
+  dataset_url: $store
   teacher_cache_url: $cache
   training:
     backbone_preset: tiny
@@ -116,6 +135,12 @@ base:
     data.image_size: "128"
     data.threads: "2"
 EOF
+  local pair pairs
+  IFS=, read -r -a pairs <<<"$extra_overrides"
+  for pair in "${pairs[@]}"; do
+    [ -n "$pair" ] && printf '    %s: "%s"\n' "${pair%%=*}" "${pair#*=}"
+  done
+  return 0
 }
 mkdir -p "$out/sweeps"
 sweep_file() { # name, concurrency, parameters (YAML lines)
@@ -133,8 +158,13 @@ sweep_file tokens 3 '  - path: n_dynamics_tokens
     values: [1, 4, 16]'
 sweep_file null_action 1 '  - path: null_actions
     values: [true]'
+sweep_file conditioning 8 '  - path: model.backbone.embedding_init_std
+    values: [0.02, 1.0]
+  - path: model.action_expert.depth
+    values: [2, 4]
+  - path: model.action_expert.interleave_self_attention
+    values: [true, false]'
 
-sweeps=(modules tokens null_action)
 ids=()
 for name in "${sweeps[@]}"; do
   "$bin/sgwam" sweep submit "$out/sweeps/$name.yaml" | tee "$out/sweeps/$name.submitted"
@@ -165,13 +195,17 @@ if [ "$run_probe" != 0 ]; then
   log "probe: held-out store of $probe_episodes episodes, $probe_batches batches a trial"
   held_cache=$(synth_store "$out/held-out" "$probe_episodes" 1)
   mkdir -p "$out/probe"
+  probing=0
   while IFS=$'\t' read -r name job checkpoint; do
     [ -n "$checkpoint" ] || continue
-    "$bin/sgwam-trainer" probe --checkpoint "$checkpoint" --store "$out/held-out" \
+    { "$bin/sgwam-trainer" probe --checkpoint "$checkpoint" --store "$out/held-out" \
       --teacher-cache "$held_cache" --batches "$probe_batches" --batch-size "$batch" \
-      --device "$device" --json-out "$out/probe/$name.json" >"$out/probe/$name.txt" 2>&1 ||
-      log "probe $name (job $job) failed"
+      --device "$device" --json-out "$out/probe/$name.json" </dev/null >"$out/probe/$name.txt" 2>&1 ||
+      log "probe $name (job $job) failed"; } &
+    probing=$((probing + 1))
+    if [ "$probing" -ge "$probe_jobs" ]; then wait -n; probing=$((probing - 1)); fi
   done < <(tail -n +2 "$out/variants.tsv")
+  wait
 fi
 if [ "$run_eval" = 0 ]; then
   log "trained; evaluation left to the caller (EVAL=0)"

@@ -37,13 +37,20 @@ def trial_name(sweep, row):
         return f"N_q={row['n_dynamics_tokens']}"
     if sweep == "null_action":
         return "null-action"
+    if sweep == "conditioning":
+        expert = row["model.action_expert.interleave_self_attention"]
+        attention = "interleaved" if truthy(expert) else "all cross"
+        return (
+            f"emb {row['model.backbone.embedding_init_std']}, "
+            f"depth {row['model.action_expert.depth']}, {attention}"
+        )
     raise ValueError(f"unknown sweep {sweep}")
 
 
 def trials(out):
     """(sweep, name, row) of every trial, in the order the paper's tables list them."""
     found = []
-    for sweep in ["modules", "tokens", "null_action"]:
+    for sweep in ["modules", "tokens", "null_action", "conditioning"]:
         path = out / "sweeps" / f"{sweep}.csv"
         if not path.exists():
             continue

@@ -14,6 +14,35 @@ use std::process::Command;
 
 use sgwam_tests::cluster::binary;
 
+/// The config a trial's worker resolved, as its checkpoint recorded it.
+fn trial_config(checkpoint: &str) -> serde_json::Value {
+    serde_json::from_str(
+        &std::fs::read_to_string(Path::new(checkpoint).join("config.json")).unwrap(),
+    )
+    .unwrap()
+}
+
+/// Runs the script at toy scale on 2 CPU workers with `env` added; panics if it fails.
+fn replicate(out: &Path, env: &[(&str, &str)]) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let bin = binary("sgwam-coordinator").parent().unwrap().to_path_buf();
+    let status = Command::new(root.join("scripts/replicate-ablations.sh"))
+        .arg(out)
+        .envs([
+            ("BIN", bin.to_str().unwrap()),
+            ("DEVICE", "cpu"),
+            ("STEPS", "3"),
+            ("BATCH", "2"),
+            ("WORKERS", "2"),
+            ("THREADS", "1"),
+            ("EPISODES", "8"),
+        ])
+        .envs(env.iter().copied())
+        .status()
+        .expect("running scripts/replicate-ablations.sh");
+    assert!(status.success(), "the script failed; see {}", out.display());
+}
+
 const VARIANTS: [&str; 8] = [
     "SG-WAM",
     "no geo",
@@ -27,29 +56,20 @@ const VARIANTS: [&str; 8] = [
 
 #[test]
 fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let out = std::env::temp_dir().join(format!("sgwam-replication-{}", std::process::id()));
-    let bin = binary("sgwam-coordinator").parent().unwrap().to_path_buf();
-    let status = Command::new(root.join("scripts/replicate-ablations.sh"))
-        .arg(&out)
-        .envs([
-            ("BIN", bin.to_str().unwrap()),
-            ("DEVICE", "cpu"),
-            ("STEPS", "3"),
-            ("BATCH", "2"),
-            ("WORKERS", "2"),
-            ("THREADS", "1"),
-            ("EPISODES", "8"),
+    replicate(
+        &out,
+        &[
             ("EVAL_EPISODES", "2"),
             ("EVAL_TASKS", "1"),
             ("EVAL_MAX_STEPS", "6"),
             ("EVAL_JOBS", "2"),
             ("PROBE_EPISODES", "4"),
             ("PROBE_BATCHES", "2"),
-        ])
-        .status()
-        .expect("running scripts/replicate-ablations.sh");
-    assert!(status.success(), "the script failed; see {}", out.display());
+            ("PROBE_JOBS", "2"),
+            ("OVERRIDES", "model.backbone.embedding_init_std=1.0"),
+        ],
+    );
 
     let variants = std::fs::read_to_string(out.join("variants.tsv")).unwrap();
     let rows: Vec<Vec<&str>> = variants
@@ -87,6 +107,13 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
             .map(|r| r["swap"].as_str().unwrap())
             .collect();
         assert_eq!(swaps, ["none", "images", "instruction"], "{}", row[0]);
+        // OVERRIDES reached every trial's resolved config.
+        let config = trial_config(row[2]);
+        assert_eq!(
+            config["model"]["backbone"]["embedding_init_std"], 1.0,
+            "{}",
+            row[0]
+        );
     }
     assert!(out.join("eval/random/eval.json").exists());
 
@@ -129,5 +156,58 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
             assert!(stderr.parse::<f64>().unwrap() >= 0.0, "{probe_row:?}");
         }
     }
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn the_conditioning_sweep_reuses_a_store_and_sets_its_grid_in_every_trial() {
+    let first =
+        std::env::temp_dir().join(format!("sgwam-replication-store-{}", std::process::id()));
+    replicate(
+        &first,
+        &[("SWEEPS", "null_action"), ("PROBE", "0"), ("EVAL", "0")],
+    );
+    let store = first.join("store");
+    let out = std::env::temp_dir().join(format!("sgwam-conditioning-{}", std::process::id()));
+    replicate(
+        &out,
+        &[
+            ("SWEEPS", "conditioning"),
+            ("STORE", store.to_str().unwrap()),
+            ("PROBE", "0"),
+            ("EVAL", "0"),
+        ],
+    );
+    assert!(!out.join("store").exists(), "the store was written again");
+    let variants = std::fs::read_to_string(out.join("variants.tsv")).unwrap();
+    let rows: Vec<Vec<&str>> = variants
+        .lines()
+        .skip(1)
+        .map(|l| l.split('\t').collect())
+        .collect();
+    assert_eq!(rows.len(), 8, "{variants}");
+    let mut seen = Vec::new();
+    for row in &rows {
+        let config = trial_config(row[2]);
+        assert_eq!(config["data"]["url"], store.to_str().unwrap(), "{}", row[0]);
+        let model = &config["model"];
+        let std = model["backbone"]["embedding_init_std"].as_f64().unwrap();
+        let depth = model["action_expert"]["depth"].as_i64().unwrap();
+        let interleaved = model["action_expert"]["interleave_self_attention"]
+            .as_bool()
+            .unwrap();
+        let attention = if interleaved {
+            "interleaved"
+        } else {
+            "all cross"
+        };
+        // The trial's name says what its config is.
+        assert_eq!(row[0], format!("emb {std:?}, depth {depth}, {attention}"));
+        seen.push((std.to_string(), depth, interleaved));
+    }
+    seen.sort();
+    seen.dedup();
+    assert_eq!(seen.len(), 8, "every grid point once: {seen:?}");
+    std::fs::remove_dir_all(&first).ok();
     std::fs::remove_dir_all(&out).ok();
 }
