@@ -9,7 +9,8 @@
 #   rep      the ablation replication's training (#11): scripts/replicate-ablations.sh with
 #            DEVICE=cuda, 8 trials at once, its STEPS calibrated by a short run of the same
 #            sweeps to fill the time left; every trial's policy exported for evaluation
-#            elsewhere (WORK_DIR/policies, index.txt names them)
+#            elsewhere (WORK_DIR/policies, index.txt names them), or with REP_EVAL=1 evaluated
+#            here too (WORK_DIR/eval: replication.md and each trial's eval.json and strips)
 #
 #   scripts/gpu-measurements.sh BIN_DIR OFFICIAL_VGGT_DIR WORK_DIR [STAGES]
 #
@@ -20,7 +21,9 @@
 # every finished stage is packed there as <stage>.tar.gz at once (what a time-limited remote
 # call gets back even when a later stage is killed); files over 15 MB are split.
 # The rep stage's scale: REP_DEVICE (cuda), REP_WORKERS (8), REP_EPISODES (800),
-# REP_CALIBRATION_STEPS (100), REP_MIN_STEPS (200: fewer and it trains nothing).
+# REP_CALIBRATION_STEPS (100), REP_MIN_STEPS (200: fewer and it trains nothing), REP_RESERVE_S
+# (100: the time kept after training for the probe, the export and packing). SWEEPS, OVERRIDES,
+# PROBE_BATCHES and PROBE_JOBS reach scripts/replicate-ablations.sh as they are.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 bin=$(cd "${1:?usage: BIN_DIR OFFICIAL_VGGT_DIR WORK_DIR [STAGES]}" && pwd)
@@ -97,12 +100,14 @@ if [[ $stages == *,rep,* ]]; then
   fi
   rep=$work/rep
   settings=(BIN="$bin" DEVICE="${REP_DEVICE:-cuda}" WORKERS="${REP_WORKERS:-8}" THREADS=2 BATCH=32
-    EPISODES="${REP_EPISODES:-800}" EVAL=0)
+    EPISODES="${REP_EPISODES:-800}" EVAL="${REP_EVAL:-0}")
   calibration_steps=${REP_CALIBRATION_STEPS:-100}
   log "rep: calibration, $calibration_steps steps"
-  env "${settings[@]}" STEPS=$calibration_steps scripts/replicate-ablations.sh "$rep/calibration" >"$work/calibration.log" 2>&1
+  # The calibration writes the store that the real run then reuses; it skips the probe.
+  env "${settings[@]}" STEPS=$calibration_steps PROBE=0 EVAL=0 scripts/replicate-ablations.sh "$rep/calibration" >"$work/calibration.log" 2>&1
+  cp "$rep/calibration/store.txt" "$rep/store.txt" 2>/dev/null && mv "$rep/calibration/store" "$rep/store"
   took=$(sed -n 's/.*sweeps ended after \([0-9]*\) s/\1/p' "$rep/calibration/replicate.log")
-  train_s=$(($(left) - 100))
+  train_s=$(($(left) - ${REP_RESERVE_S:-100}))
   steps=$((calibration_steps * train_s / (${took:-0} > 0 ? took : 1)))
   steps=$((steps >= 100 ? steps / 10 * 10 : steps))
   log "rep: $calibration_steps steps took ${took:-?} s; $steps steps for ${train_s} s" | tee "$work/calibration.txt"
@@ -110,8 +115,8 @@ if [[ $stages == *,rep,* ]]; then
     log "rep: too few steps"
     exit 0
   fi
-  env "${settings[@]}" STEPS=$steps TRAIN_DEADLINE_S=$((train_s + 30)) \
-    timeout $((train_s + 60)) scripts/replicate-ablations.sh "$rep/out" 2>&1 | tail -20
+  env "${settings[@]}" STEPS=$steps TRAIN_DEADLINE_S=$((train_s + 30)) STORE="$rep/store" \
+    timeout $((train_s + ${REP_RESERVE_S:-100} - 40)) scripts/replicate-ablations.sh "$rep/out" 2>&1 | tail -20
   policies=$work/policies
   mkdir -p "$policies"
   tail -n +2 "$rep/out/variants.tsv" | while IFS=$'\t' read -r name job checkpoint; do
@@ -121,6 +126,12 @@ if [[ $stages == *,rep,* ]]; then
       echo "$name -> $slug ($(basename "$checkpoint"))"
   done | tee "$policies/index.txt"
   cp -r "$rep/out/sweeps" "$rep/out/variants.tsv" "$rep/out/replicate.log" "$work/calibration.txt" "$policies/"
+  [ -d "$rep/out/probe" ] && cp -r "$rep/out/probe" "$policies/"
   pack policies
+  if [ -f "$rep/out/replication.md" ]; then
+    mkdir -p "$work/eval"
+    cp -r "$rep/out/eval/." "$rep/out/replication.md" "$work/eval/"
+    pack eval
+  fi
 fi
 log "done"
