@@ -22,6 +22,16 @@ fn trial_config(checkpoint: &str) -> serde_json::Value {
     .unwrap()
 }
 
+/// `variants.tsv` of a run: name, job id and final checkpoint of every trial.
+fn variant_rows(out: &Path) -> Vec<Vec<String>> {
+    std::fs::read_to_string(out.join("variants.tsv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split('\t').map(str::to_owned).collect())
+        .collect()
+}
+
 /// Runs the script at toy scale on 2 CPU workers with `env` added; panics if it fails.
 fn replicate(out: &Path, env: &[(&str, &str)]) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
@@ -71,22 +81,17 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
         ],
     );
 
-    let variants = std::fs::read_to_string(out.join("variants.tsv")).unwrap();
-    let rows: Vec<Vec<&str>> = variants
-        .lines()
-        .skip(1)
-        .map(|l| l.split('\t').collect())
-        .collect();
-    let names: Vec<&str> = rows.iter().map(|r| r[0]).collect();
+    let rows = variant_rows(&out);
+    let names: Vec<&str> = rows.iter().map(|r| r[0].as_str()).collect();
     assert_eq!(names, VARIANTS);
     for row in &rows {
         assert!(
             row[2].ends_with("step-00000003")
-                && Path::new(row[2]).join("online.safetensors").exists(),
+                && Path::new(&row[2]).join("online.safetensors").exists(),
             "{row:?}"
         );
         let eval: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(out.join("eval").join(row[0]).join("eval.json")).unwrap(),
+            &std::fs::read_to_string(out.join("eval").join(&row[0]).join("eval.json")).unwrap(),
         )
         .unwrap();
         // 4 suites x 1 task x 2 episodes.
@@ -108,7 +113,7 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
             .collect();
         assert_eq!(swaps, ["none", "images", "instruction"], "{}", row[0]);
         // OVERRIDES reached every trial's resolved config.
-        let config = trial_config(row[2]);
+        let config = trial_config(&row[2]);
         assert_eq!(
             config["model"]["backbone"]["embedding_init_std"], 1.0,
             "{}",
@@ -179,16 +184,11 @@ fn the_conditioning_sweep_reuses_a_store_and_sets_its_grid_in_every_trial() {
         ],
     );
     assert!(!out.join("store").exists(), "the store was written again");
-    let variants = std::fs::read_to_string(out.join("variants.tsv")).unwrap();
-    let rows: Vec<Vec<&str>> = variants
-        .lines()
-        .skip(1)
-        .map(|l| l.split('\t').collect())
-        .collect();
-    assert_eq!(rows.len(), 8, "{variants}");
+    let rows = variant_rows(&out);
+    assert_eq!(rows.len(), 8, "{rows:?}");
     let mut seen = Vec::new();
     for row in &rows {
-        let config = trial_config(row[2]);
+        let config = trial_config(&row[2]);
         assert_eq!(config["data"]["url"], store.to_str().unwrap(), "{}", row[0]);
         let model = &config["model"];
         let std = model["backbone"]["embedding_init_std"].as_f64().unwrap();
