@@ -367,7 +367,7 @@ fn activation_checkpointing_gives_the_gradients_of_the_plain_backward() {
 }
 
 /// How much the dynamics-token states change, relative to their size, when only the
-/// instruction's last word changes and when only the images change.
+/// instruction's last letter changes and when only the images change.
 fn dynamics_state_sensitivity(config: &SgWamConfig) -> (f64, f64) {
     let policy = policy(config);
     let base = samples(config, 2);
