@@ -105,7 +105,6 @@ if [[ $stages == *,rep,* ]]; then
   log "rep: calibration, $calibration_steps steps"
   # The calibration writes the store that the real run then reuses; it skips the probe.
   env "${settings[@]}" STEPS=$calibration_steps PROBE=0 EVAL=0 scripts/replicate-ablations.sh "$rep/calibration" >"$work/calibration.log" 2>&1
-  cp "$rep/calibration/store.txt" "$rep/store.txt" 2>/dev/null && mv "$rep/calibration/store" "$rep/store"
   took=$(sed -n 's/.*sweeps ended after \([0-9]*\) s/\1/p' "$rep/calibration/replicate.log")
   train_s=$(($(left) - ${REP_RESERVE_S:-100}))
   steps=$((calibration_steps * train_s / (${took:-0} > 0 ? took : 1)))
@@ -115,7 +114,7 @@ if [[ $stages == *,rep,* ]]; then
     log "rep: too few steps"
     exit 0
   fi
-  env "${settings[@]}" STEPS=$steps TRAIN_DEADLINE_S=$((train_s + 30)) STORE="$rep/store" \
+  env "${settings[@]}" STEPS=$steps TRAIN_DEADLINE_S=$((train_s + 30)) STORE="$rep/calibration/store" \
     timeout $((train_s + ${REP_RESERVE_S:-100} - 40)) scripts/replicate-ablations.sh "$rep/out" 2>&1 | tail -20
   policies=$work/policies
   mkdir -p "$policies"

@@ -221,9 +221,11 @@ evaluate() { # name, checkpoint, extra args...
   OMP_NUM_THREADS=$eval_threads "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --episodes-per-task "$eval_episodes" \
     --tasks-per-suite "$eval_tasks" --max-steps "$eval_max_steps" --out "$out/eval/$name" "$@" >"$out/eval/$name.txt" 2>&1 || log "eval $name failed"
 }
+# The floor is the full model's architecture: the SG-WAM trial's, else (a run without the
+# module sweep) the first trial's; in the conditioning sweep that is the base job itself.
 full=""
 while IFS=$'\t' read -r name job checkpoint; do
-  [ "$name" = "SG-WAM" ] && full=$checkpoint
+  if [ "$name" = "SG-WAM" ] || [ -z "$full" ]; then full=$checkpoint; fi
   [ -n "$checkpoint" ] || { log "$name (job $job): no checkpoint"; continue; }
   evaluate "$name" "$checkpoint" &
   running=$((running + 1))

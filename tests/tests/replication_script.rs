@@ -168,9 +168,21 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
 fn the_conditioning_sweep_reuses_a_store_and_sets_its_grid_in_every_trial() {
     let first =
         std::env::temp_dir().join(format!("sgwam-replication-store-{}", std::process::id()));
+    // Without the module sweep the floor takes the first trial's architecture.
     replicate(
         &first,
-        &[("SWEEPS", "null_action"), ("PROBE", "0"), ("EVAL", "0")],
+        &[
+            ("SWEEPS", "null_action"),
+            ("PROBE", "0"),
+            ("EVAL_EPISODES", "1"),
+            ("EVAL_TASKS", "1"),
+            ("EVAL_MAX_STEPS", "2"),
+        ],
+    );
+    assert!(first.join("eval/null-action/eval.json").exists());
+    assert!(
+        first.join("eval/random/eval.json").exists(),
+        "no random-weight floor"
     );
     let store = first.join("store");
     let out = std::env::temp_dir().join(format!("sgwam-conditioning-{}", std::process::id()));
