@@ -67,21 +67,25 @@ out=$(cd "$out" && pwd)
 rm -rf "$out"/jobs.db* "$out/runs" "$out/sweeps" "$out/eval" "$out/probe" "$out/replicate.log"
 log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$out/replicate.log"; }
 
-# synth_store DIR EPISODES SEED: a store of scripted demonstrations at 128x128 with the
-# simulator's geometry teacher; prints the teacher cache's URL.
-synth_store() {
-  "$bin/sgwam-dataset" synth --out "$1" --episodes "$2" --seed "$3" --image-size 128 \
-    --geometry-teacher 64 --overwrite >"$1.txt"
+# teacher_cache DIR: the teacher cache's URL from the synth output DIR.txt beside a store.
+teacher_cache() {
   local cache
   cache=$(sed -n 's/^teacher cache: \([^ ]*\) .*/\1/p' "$1.txt")
   [ -n "$cache" ] || { log "no teacher cache in the synth output $1.txt" >&2; exit 1; }
   echo "$cache"
 }
 
+# synth_store DIR EPISODES SEED: a store of scripted demonstrations at 128x128 with the
+# simulator's geometry teacher; prints the teacher cache's URL.
+synth_store() {
+  "$bin/sgwam-dataset" synth --out "$1" --episodes "$2" --seed "$3" --image-size 128 \
+    --geometry-teacher 64 --overwrite >"$1.txt"
+  teacher_cache "$1"
+}
+
 if [ -n "${STORE:-}" ]; then
   store=$(cd "$STORE" && pwd)
-  cache=$(sed -n 's/^teacher cache: \([^ ]*\) .*/\1/p' "$STORE.txt")
-  [ -n "$cache" ] || { log "no teacher cache in $STORE.txt" >&2; exit 1; }
+  cache=$(teacher_cache "$STORE")
   log "store: $store (reused)"
 else
   log "store: $episodes episodes, 128x128, simulator geometry teacher (64-d)"
