@@ -22,7 +22,7 @@
 # call gets back even when a later stage is killed); files over 15 MB are split.
 # The rep stage's scale: REP_DEVICE (cuda), REP_WORKERS (8), REP_EPISODES (800),
 # REP_CALIBRATION_STEPS (100), REP_MIN_STEPS (200: fewer and it trains nothing), REP_RESERVE_S
-# (100: the time kept after training for the probe, the export and packing). SWEEPS, OVERRIDES,
+# (100: the time kept after training for the probe, the export and packing). SWEEPS, OVERRIDES, NOISE_SCALE,
 # PROBE_BATCHES and PROBE_JOBS reach scripts/replicate-ablations.sh as they are.
 set -uo pipefail
 cd "$(dirname "$0")/.."

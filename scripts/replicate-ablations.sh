@@ -35,7 +35,9 @@
 # model.backbone.embedding_init_std=1.0), CHECKPOINT_EVERY (default STEPS; less keeps a
 # checkpoint of trials that TRAIN_DEADLINE_S cancels), STORE (a store an earlier run wrote, with
 # its synth output beside it as STORE.txt, reused instead of writing OUT_DIR/store), PROBE_JOBS
-# (probes at once, default 1).
+# (probes at once, default 1), NOISE_SCALE (the scale of the noise every probed and evaluated
+# chunk is integrated from, `--noise-scale`; default the checkpoint's, 1 = sample, 0 = one
+# deterministic chunk per observation).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: scripts/replicate-ablations.sh OUT_DIR}
@@ -61,6 +63,8 @@ read -r -a sweeps <<<"${SWEEPS:-modules tokens null_action}"
 checkpoint_every=${CHECKPOINT_EVERY:-$steps}
 extra_overrides=${OVERRIDES:-}
 probe_jobs=${PROBE_JOBS:-1}
+noise_args=()
+[ -n "${NOISE_SCALE:-}" ] && noise_args=(--noise-scale "$NOISE_SCALE")
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
 # A fresh job store and results each time (the store is rewritten too).
@@ -204,7 +208,7 @@ if [ "$run_probe" != 0 ]; then
     [ -n "$checkpoint" ] || continue
     { "$bin/sgwam-trainer" probe --checkpoint "$checkpoint" --store "$out/held-out" \
       --teacher-cache "$held_cache" --batches "$probe_batches" --batch-size "$batch" \
-      --device "$device" --json-out "$out/probe/$name.json" </dev/null >"$out/probe/$name.txt" 2>&1 ||
+      --device "$device" "${noise_args[@]}" --json-out "$out/probe/$name.json" </dev/null >"$out/probe/$name.txt" 2>&1 ||
       log "probe $name (job $job) failed"; } &
     probing=$((probing + 1))
     if [ "$probing" -ge "$probe_jobs" ]; then wait -n; probing=$((probing - 1)); fi
@@ -223,7 +227,7 @@ evaluate() { # name, checkpoint, extra args...
   local name=$1 checkpoint=$2
   shift 2
   OMP_NUM_THREADS=$eval_threads "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --episodes-per-task "$eval_episodes" \
-    --tasks-per-suite "$eval_tasks" --max-steps "$eval_max_steps" --out "$out/eval/$name" "$@" >"$out/eval/$name.txt" 2>&1 || log "eval $name failed"
+    --tasks-per-suite "$eval_tasks" --max-steps "$eval_max_steps" "${noise_args[@]}" --out "$out/eval/$name" "$@" >"$out/eval/$name.txt" 2>&1 || log "eval $name failed"
 }
 # The floor is the full model's architecture: the SG-WAM trial's, else (a run without the
 # module sweep) the first trial's; in the conditioning sweep that is the base job itself.

@@ -110,22 +110,28 @@ def table(out):
 
 def probe_table(out, found):
     """What each trial's action loss reads (`sgwam-trainer probe` on the held-out store): the
-    loss as recorded, and its paired change when the images or the instructions are swapped
-    between samples. Printed only when some trial was probed."""
+    loss as recorded, its paired change when the images or the instructions are swapped
+    between samples, and the open-loop error of the chunk the policy samples beside that of a
+    constant chunk. Printed only when some trial was probed."""
     probes = {name: out / "probe" / f"{name}.json" for _, name, _ in found}
     if not any(path.exists() for path in probes.values()):
         return
     print("\nWhat the action loss reads (held-out store; mean ± standard error over batches):\n")
-    print("| variant | held-out loss/act | images swapped | instruction swapped |")
-    print("|---|---|---|---|")
+    print("| variant | held-out loss/act | images swapped | instruction swapped | sampled chunk error | constant chunk |")
+    print("|---|---|---|---|---|---|")
     for name, path in probes.items():
         if not path.exists():
-            print(f"| {name} | n/a | n/a | n/a |")
+            print(f"| {name} | n/a | n/a | n/a | n/a | n/a |")
             continue
-        rows = {row["swap"]: row["act"] for row in json.loads(path.read_text())["rows"]}
-        recorded = rows["none"]
-        changes = [rows[swap]["change"] for swap in ("images", "instruction")]
+        report = json.loads(path.read_text())
+        rows = {row["swap"]: row for row in report["rows"]}
+        recorded = rows["none"]["act"]
+        changes = [rows[swap]["act"]["change"] for swap in ("images", "instruction")]
         cells = [f"{change:+.4f} ± {stderr:.4f}" for change, stderr in changes]
+        # The open-loop error of the sampled chunk, and of each batch's mean action (older
+        # probes did not score it).
+        for error in (rows["none"].get("chunk_error"), report.get("constant_chunk_error")):
+            cells.append(f"{error['mean']:.4f} ± {error['stderr']:.4f}" if error else "-")
         print(f"| {name} | {recorded['mean']:.4f} ± {recorded['stderr']:.4f} | " + " | ".join(cells) + " |")
 
 

@@ -152,10 +152,11 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
         let wm = !matches!(name, "no WM" | "neither");
         assert_eq!(loss_row[6] != "-", geo, "{loss_row:?}");
         assert_eq!(loss_row[7] != "-", wm, "{loss_row:?}");
-        // The probe row: the held-out loss, then both paired changes, all measured.
+        // The probe row: the held-out loss, both paired changes, the sampled chunk's error and
+        // the constant chunk's, all measured.
         let probe_row: Vec<&str> = rows_of(name)[3].split('|').map(str::trim).collect();
-        assert_eq!(probe_row.len(), 6, "{probe_row:?}");
-        for cell in &probe_row[2..5] {
+        assert_eq!(probe_row.len(), 8, "{probe_row:?}");
+        for cell in &probe_row[2..7] {
             let (value, stderr) = cell.split_once(" ± ").expect("mean ± standard error");
             assert!(value.parse::<f64>().unwrap().is_finite(), "{probe_row:?}");
             assert!(stderr.parse::<f64>().unwrap() >= 0.0, "{probe_row:?}");

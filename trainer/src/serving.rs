@@ -163,6 +163,17 @@ impl ServedPolicy {
     }
 
     /// Steps per chunk (H).
+    /// Applies a `--noise-scale` flag: the scale of the noise every chunk is integrated from
+    /// (`None` keeps the checkpoint's `model.action_expert.inference_noise_scale`).
+    pub fn set_noise_scale_flag(&mut self, scale: Option<f64>) -> anyhow::Result<()> {
+        if let Some(scale) = scale {
+            self.policy
+                .set_inference_noise_scale(scale)
+                .map_err(|err| anyhow::anyhow!("--noise-scale: {err}"))?;
+        }
+        Ok(())
+    }
+
     pub fn horizon(&self) -> usize {
         self.policy.config.action_expert.horizon as usize
     }

@@ -44,6 +44,10 @@ struct PolicyArgs {
     /// libtorch seed of the flow-matching noise.
     #[arg(long, default_value_t = 0)]
     seed: i64,
+    /// Scale of the noise each chunk is integrated from (default: the checkpoint's
+    /// `model.action_expert.inference_noise_scale`, 1 = sample; 0 = one deterministic chunk).
+    #[arg(long)]
+    noise_scale: Option<f64>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -113,11 +117,12 @@ fn main() -> anyhow::Result<()> {
 fn load(args: &PolicyArgs, random_weights: bool) -> anyhow::Result<ServedPolicy> {
     let device = sgwam_trainer::parse_device(&args.device).map_err(anyhow::Error::msg)?;
     tch::manual_seed(args.seed);
-    let policy = if random_weights {
+    let mut policy = if random_weights {
         ServedPolicy::random_like(&args.checkpoint, device, args.store.as_deref())?
     } else {
         ServedPolicy::load(&args.checkpoint, device, args.store.as_deref())?
     };
+    policy.set_noise_scale_flag(args.noise_scale)?;
     Ok(policy)
 }
 

@@ -29,11 +29,16 @@ pub struct PredictArgs {
     /// checkpoint's config).
     #[arg(long)]
     store: Option<String>,
+    /// Scale of the noise the chunk is integrated from (default: the checkpoint's
+    /// `model.action_expert.inference_noise_scale`; 0 = one deterministic chunk).
+    #[arg(long)]
+    noise_scale: Option<f64>,
 }
 
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
-    let served = ServedPolicy::load(&args.checkpoint, device, args.store.as_deref())?;
+    let mut served = ServedPolicy::load(&args.checkpoint, device, args.store.as_deref())?;
+    served.set_noise_scale_flag(args.noise_scale)?;
     let images = args
         .images
         .iter()

@@ -29,6 +29,10 @@ pub struct ProbeArgs {
     batch_size: usize,
     #[arg(long, default_value = "auto")]
     device: String,
+    /// Scale of the noise the sampled chunks are integrated from (default: the checkpoint's
+    /// `model.action_expert.inference_noise_scale`; 0 = one deterministic chunk).
+    #[arg(long)]
+    noise_scale: Option<f64>,
     /// Also write the report as JSON here.
     #[arg(long)]
     json_out: Option<PathBuf>,
@@ -42,6 +46,11 @@ pub fn run(args: ProbeArgs) -> anyhow::Result<()> {
         teacher_cache: args.teacher_cache,
     });
     let mut probe = ConditioningProbe::with_data(&checkpoint, held_out, args.batch_size, device)?;
+    if let Some(scale) = args.noise_scale {
+        probe
+            .set_inference_noise_scale(scale)
+            .map_err(|err| anyhow::anyhow!("--noise-scale: {err}"))?;
+    }
     let report = probe.run(args.batches)?;
     println!("{}", report.table());
     if let Some(path) = &args.json_out {

@@ -133,6 +133,11 @@ impl ActionExpert {
             .forward(&(normed * (&modulation[0] + 1.0) + &modulation[1]))
     }
 
+    /// Sets the scale of the noise [`Self::sample`] starts from (an inference setting).
+    pub fn set_inference_noise_scale(&mut self, scale: f64) {
+        self.config.inference_noise_scale = scale;
+    }
+
     /// Draws flow times `[B]` by the configured law.
     pub fn sample_tau(&self, batch: i64, device: tch::Device) -> Tensor {
         let options = (Kind::Float, device);
@@ -193,7 +198,8 @@ impl ActionExpert {
         per_sample.mean(Kind::Float)
     }
 
-    /// Integrates from noise at τ = 0 to actions at τ = 1 with `inference_steps` Euler steps.
+    /// Integrates from noise at τ = 0 (scaled by `inference_noise_scale`) to actions at τ = 1
+    /// with `inference_steps` Euler steps.
     pub fn sample(&self, context: &Tensor, context_mask: Option<&Tensor>) -> Tensor {
         let batch = context.size()[0];
         let steps = self.config.inference_steps;
@@ -201,7 +207,7 @@ impl ActionExpert {
         let mut actions = Tensor::randn(
             [batch, self.config.horizon, self.config.action_dim],
             (Kind::Float, context.device()),
-        );
+        ) * self.config.inference_noise_scale;
         for k in 0..steps {
             let tau = Tensor::full([batch], k as f64 * dt, (Kind::Float, context.device()));
             actions = &actions + self.velocity(&actions, &tau, context, context_mask) * dt;

@@ -150,6 +150,12 @@ pub struct ActionExpertConfig {
     pub tau_sampling: TauSampling,
     /// Euler steps from τ = 0 (noise) to τ = 1 at inference.
     pub inference_steps: i64,
+    /// Scale of the Gaussian the inference integration starts from: 1 samples the learned
+    /// chunk distribution (the paper's inference); 0 integrates from its centre, one
+    /// deterministic chunk per observation. A small policy whose chunk distribution is still
+    /// wide executes a random walk when it samples (docs/replication.md, session 9); a
+    /// deployment knob like a language model's temperature, not used in training.
+    pub inference_noise_scale: f64,
 }
 
 impl Default for ActionExpertConfig {
@@ -163,6 +169,7 @@ impl Default for ActionExpertConfig {
             interleave_self_attention: true,
             tau_sampling: TauSampling::Uniform,
             inference_steps: 10,
+            inference_noise_scale: 1.0,
         }
     }
 }
@@ -250,6 +257,15 @@ impl SgWamConfig {
             if value < 1 {
                 return Err(invalid(key, format!("must be at least 1, got {value}")));
             }
+        }
+        if !(expert.inference_noise_scale.is_finite() && expert.inference_noise_scale >= 0.0) {
+            return Err(invalid(
+                "model.action_expert.inference_noise_scale",
+                format!(
+                    "must be a number at least 0, got {}",
+                    expert.inference_noise_scale
+                ),
+            ));
         }
         if expert.width % expert.heads != 0 {
             return Err(invalid(

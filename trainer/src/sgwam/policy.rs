@@ -358,6 +358,17 @@ impl SgWamPolicy {
         }
     }
 
+    /// Sets the scale of the noise the deployed policy's chunks are integrated from
+    /// (`model.action_expert.inference_noise_scale`); checked as the config checks it.
+    pub fn set_inference_noise_scale(&mut self, scale: f64) -> Result<(), ModelError> {
+        let mut config = self.config.clone();
+        config.action_expert.inference_noise_scale = scale;
+        config.validate()?;
+        self.config = config;
+        self.action_expert.set_inference_noise_scale(scale);
+        Ok(())
+    }
+
     /// An action chunk `[B, H, action_dim]` (normalised units) from images and instructions:
     /// the deployed path, which uses only the VLM, the dynamics tokens and the action expert.
     pub fn predict_actions(&self, batch: &MultimodalBatch) -> Result<Tensor, ModelError> {

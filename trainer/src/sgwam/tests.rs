@@ -463,3 +463,64 @@ fn an_embedding_scale_for_a_pretrained_backbone_is_rejected_by_name() {
     let err = config.validate().unwrap_err().to_string();
     assert!(err.contains("model.backbone.embedding_init_std"), "{err}");
 }
+
+#[test]
+fn a_zero_noise_scale_integrates_one_chunk_from_the_centre_of_the_noise() {
+    let config = SgWamConfig::tiny();
+    let mut policy = policy(&config);
+    let batch = batch_for(&policy, &samples(&config, 2));
+    let chunk = |policy: &SgWamPolicy, seed: i64| {
+        tch::manual_seed(seed);
+        policy.predict_actions(&batch.current).unwrap()
+    };
+    // Scale 1 (the default): two seeds sample two chunks.
+    assert_eq!(policy.config.action_expert.inference_noise_scale, 1.0);
+    assert!(
+        chunk(&policy, 1)
+            .not_equal_tensor(&chunk(&policy, 2))
+            .any()
+            .int64_value(&[])
+            == 1
+    );
+
+    policy.set_inference_noise_scale(0.0).unwrap();
+    let deterministic = chunk(&policy, 1);
+    assert!(
+        deterministic.equal(&chunk(&policy, 2)),
+        "the seed no longer matters"
+    );
+    // It is the Euler integration from all-zero actions.
+    let context = tch::no_grad(|| {
+        encode_with_dynamics_tokens(&policy.vlm, &policy.dynamics_tokens, &batch.current)
+    })
+    .unwrap();
+    let steps = config.action_expert.inference_steps;
+    let mut actions = Tensor::zeros([2, 8, 7], (Kind::Float, Device::Cpu));
+    tch::no_grad(|| {
+        for k in 0..steps {
+            let tau = Tensor::full([2], k as f64 / steps as f64, (Kind::Float, Device::Cpu));
+            actions = &actions
+                + policy.action_expert.velocity(
+                    &actions,
+                    &tau,
+                    &context.hidden,
+                    context.mask.as_ref(),
+                ) / steps as f64;
+        }
+    });
+    let gap = (&actions - &deterministic).abs().max().double_value(&[]);
+    assert!(gap < 1e-5, "{gap}");
+
+    let err = policy
+        .set_inference_noise_scale(-0.5)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("model.action_expert.inference_noise_scale"),
+        "{err}"
+    );
+    assert_eq!(
+        policy.config.action_expert.inference_noise_scale, 0.0,
+        "a rejected scale changes nothing"
+    );
+}

@@ -10,11 +10,18 @@
 //! the flow-matching draws (τ, ε come from the sample's own seed), stays with the sample, so
 //! the three scores are paired and their difference is what that input contributes. Nothing
 //! is trained: the losses run under no-grad on the checkpoint's online and EMA parameters.
+//!
+//! The flow-matching loss depends on how τ is drawn, so it does not compare policies trained
+//! under different τ laws, and it is not what a rollout executes. Each condition therefore
+//! also scores the chunk the policy samples (its inference integration from noise seeded per
+//! batch, the same in every condition) against the recorded chunk: the open-loop action error
+//! that openpi and LeRobot report. The error of the best constant chunk (each batch's mean
+//! action) puts it on a scale.
 
 use std::borrow::Cow;
 
 use serde::Serialize;
-use tch::Device;
+use tch::{Device, Kind, Tensor};
 
 use super::config::DataConfig;
 use super::trainer::{
@@ -94,6 +101,9 @@ pub struct LossSummary {
 pub struct ProbeRow {
     pub swap: Swap,
     pub act: LossSummary,
+    /// Mean squared error of the sampled chunk against the recorded one over valid steps
+    /// (normalised action units).
+    pub chunk_error: LossSummary,
     pub geo: Option<LossSummary>,
     pub pred: Option<LossSummary>,
 }
@@ -106,6 +116,15 @@ pub struct ProbeReport {
     /// Samples whose donor carries the same instruction: the instruction swap leaves them
     /// unchanged (tasks repeat within a batch by chance).
     pub same_instruction_donors: usize,
+    /// [`ProbeRow::chunk_error`] of a policy that answers every sample of a batch with that
+    /// batch's mean recorded action at every step: the scale an error is read against.
+    pub constant_chunk_error: LossSummary,
+    /// The recorded condition's chunk error per action dimension (x, y, z, roll, pitch, yaw,
+    /// gripper for the simulator), mean over batches: which parts of the action the policy
+    /// gets right.
+    pub chunk_error_by_dim: Vec<f64>,
+    /// The constant chunk's error per action dimension.
+    pub constant_chunk_error_by_dim: Vec<f64>,
     pub rows: Vec<ProbeRow>,
 }
 
@@ -132,20 +151,37 @@ impl ProbeReport {
                 }
             },
         };
-        let mut out =
-            String::from("| inputs | loss/act | loss/geo | loss/pred |\n|---|---|---|---|\n");
+        let mut out = String::from(
+            "| inputs | loss/act | loss/geo | loss/pred | sampled chunk error |\n|---|---|---|---|---|\n",
+        );
         for row in &self.rows {
             out.push_str(&format!(
-                "| {} | {} | {} | {} |\n",
+                "| {} | {} | {} | {} | {} |\n",
                 row.swap.label(),
                 cell(&Some(&row.act)),
                 cell(&row.geo.as_ref()),
                 cell(&row.pred.as_ref()),
+                cell(&Some(&row.chunk_error)),
             ));
         }
         out.push_str(&format!(
-            "\n{} batches, {} samples ({} with a same-instruction donor); in brackets the paired change against the samples as recorded.\n",
-            self.batches, self.samples, self.same_instruction_donors
+            "\n{} batches, {} samples ({} with a same-instruction donor); in brackets the paired change against the samples as recorded. A constant chunk (each batch's mean action) has a chunk error of {}.\n",
+            self.batches,
+            self.samples,
+            self.same_instruction_donors,
+            cell(&Some(&self.constant_chunk_error)),
+        ));
+        let dims = |values: &[f64]| {
+            values
+                .iter()
+                .map(|v| format!("{v:.4}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        out.push_str(&format!(
+            "Chunk error per action dimension, as recorded: [{}]; constant chunk: [{}].\n",
+            dims(&self.chunk_error_by_dim),
+            dims(&self.constant_chunk_error_by_dim),
         ));
         out
     }
@@ -241,13 +277,19 @@ impl ConditioningProbe {
         Self::new(checkpoint, source, batch_size, device)
     }
 
+    /// Sets the scale of the noise the sampled chunks start from.
+    pub fn set_inference_noise_scale(&mut self, scale: f64) -> Result<(), crate::ModelError> {
+        self.policy.set_inference_noise_scale(scale)
+    }
+
     /// Scores `batches` batches under every [`Swap`].
     pub fn run(&mut self, batches: usize) -> anyhow::Result<ProbeReport> {
         anyhow::ensure!(batches >= 1, "batches: must be at least 1");
         let mut scores: Vec<Vec<BatchLosses>> = vec![Vec::new(); Swap::ALL.len()];
         let mut samples = 0;
         let mut same_instruction_donors = 0;
-        for _ in 0..batches {
+        let mut constant_errors: Vec<Vec<f64>> = Vec::with_capacity(batches);
+        for index in 0..batches {
             let batch = self.source.next_batch(self.batch_size)?;
             anyhow::ensure!(
                 batch.len() >= 2,
@@ -259,7 +301,11 @@ impl ConditioningProbe {
                 .filter(|&i| batch[i].instruction == batch[(i + 1) % batch.len()].instruction)
                 .count();
             for (slot, swap) in Swap::ALL.iter().enumerate() {
-                scores[slot].push(self.score(&swap.apply(&batch))?);
+                let (losses, constant) = self.score(&swap.apply(&batch), index)?;
+                scores[slot].push(losses);
+                if *swap == Swap::None {
+                    constant_errors.push(constant);
+                }
             }
         }
         let recorded = &scores[0];
@@ -273,36 +319,103 @@ impl ConditioningProbe {
                 ProbeRow {
                     swap,
                     act: summary(|b| Some(b.act)).expect("every batch has an action loss"),
+                    chunk_error: summary(|b| Some(b.chunk_error)).expect("every batch samples"),
                     geo: summary(|b| b.geo),
                     pred: summary(|b| b.pred),
                 }
             })
             .collect();
+        let overall =
+            |by_dim: &[Vec<f64>]| -> Vec<f64> { by_dim.iter().map(|d| mean(d)).collect() };
+        let (constant_mean, constant_stderr) = mean_and_stderr(&overall(&constant_errors));
         Ok(ProbeReport {
             batches,
             samples,
             same_instruction_donors,
+            constant_chunk_error: LossSummary {
+                mean: constant_mean,
+                stderr: constant_stderr,
+                change: None,
+            },
+            chunk_error_by_dim: mean_by_dim(recorded.iter().map(|b| b.chunk_by_dim.as_slice())),
+            constant_chunk_error_by_dim: mean_by_dim(constant_errors.iter().map(Vec::as_slice)),
             rows,
         })
     }
 
-    fn score(&self, samples: &[TrainingSample]) -> anyhow::Result<BatchLosses> {
+    /// The losses and sampled chunk error of one batch under one condition, and the error
+    /// of the batch's constant chunk. The `index`-th batch's sampling noise is the same in
+    /// every condition.
+    fn score(
+        &self,
+        samples: &[TrainingSample],
+        index: usize,
+    ) -> anyhow::Result<(BatchLosses, Vec<f64>)> {
         let batch = self.builder.build(samples, self.device)?;
         let losses = tch::no_grad(|| self.policy.losses(&batch))?;
-        Ok(BatchLosses {
-            act: losses.act.double_value(&[]),
-            geo: losses.geo.map(|t| t.double_value(&[])),
-            pred: losses.pred.map(|t| t.double_value(&[])),
-        })
+        tch::manual_seed(SAMPLING_SEED + index as i64);
+        let sampled = self.policy.predict_actions(&batch.current)?;
+        let chunk_by_dim = chunk_error_by_dim(&sampled, &batch.actions, &batch.action_mask);
+        let constant = tch::no_grad(|| {
+            let mask = batch.action_mask.to_kind(Kind::Float).unsqueeze(-1);
+            let mean =
+                (&batch.actions * &mask).sum_dim_intlist([0, 1].as_slice(), true, Kind::Float)
+                    / mask.sum(Kind::Float).clamp_min(1.0);
+            chunk_error_by_dim(
+                &mean.expand_as(&batch.actions),
+                &batch.actions,
+                &batch.action_mask,
+            )
+        });
+        Ok((
+            BatchLosses {
+                act: losses.act.double_value(&[]),
+                geo: losses.geo.map(|t| t.double_value(&[])),
+                pred: losses.pred.map(|t| t.double_value(&[])),
+                chunk_error: mean(&chunk_by_dim),
+                chunk_by_dim,
+            },
+            constant,
+        ))
     }
 }
 
+/// Base seed of the probe's sampling noise (batch i draws from `SAMPLING_SEED + i`).
+const SAMPLING_SEED: i64 = 0x50_0BE0;
+
+/// Mean squared error of `predicted` against `recorded` chunks `[B, H, A]` over the valid
+/// steps of `mask` `[B, H]`, per action dimension: per sample over its valid steps, then over
+/// the batch, as the action loss reduces. Their mean is the error over all dimensions.
+fn chunk_error_by_dim(predicted: &Tensor, recorded: &Tensor, mask: &Tensor) -> Vec<f64> {
+    let squared = (predicted.to_kind(Kind::Float) - recorded.to_kind(Kind::Float)).square();
+    let mask = mask.to_kind(Kind::Float).unsqueeze(-1);
+    let per_sample = (squared * &mask).sum_dim_intlist(1, false, Kind::Float)
+        / mask.sum_dim_intlist(1, false, Kind::Float).clamp_min(1.0);
+    Vec::<f64>::try_from(per_sample.mean_dim(0, false, Kind::Double))
+        .expect("a [A] tensor converts")
+}
+
+fn mean(values: &[f64]) -> f64 {
+    values.iter().sum::<f64>() / values.len().max(1) as f64
+}
+
+/// The element-wise mean of equally long rows.
+fn mean_by_dim<'a>(rows: impl Iterator<Item = &'a [f64]>) -> Vec<f64> {
+    let rows: Vec<&[f64]> = rows.collect();
+    let width = rows.first().map_or(0, |r| r.len());
+    (0..width)
+        .map(|d| rows.iter().map(|r| r[d]).sum::<f64>() / rows.len() as f64)
+        .collect()
+}
+
 /// One batch's losses under one condition.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct BatchLosses {
     act: f64,
     geo: Option<f64>,
     pred: Option<f64>,
+    chunk_error: f64,
+    chunk_by_dim: Vec<f64>,
 }
 
 /// Mean and standard error of one loss over batches, with the paired change against
@@ -383,6 +496,27 @@ mod tests {
         };
         assert_eq!(url, "/data/train");
         assert!(!augmentation.photometric);
+    }
+
+    #[test]
+    fn the_chunk_error_averages_each_sample_over_its_valid_steps_per_dimension() {
+        // Sample 0: two valid steps with squared errors 1 and 3 (per-step means over the
+        // two action dims); its third step is past the episode end and off by 100.
+        // Sample 1: one valid step with squared error 4.
+        let recorded = Tensor::zeros([2, 3, 2], (Kind::Float, Device::Cpu));
+        let predicted = Tensor::from_slice(&[
+            1.0f32, 1.0, 1.0, 2.23606797, 100.0, 100.0, //
+            2.0, 2.0, 50.0, 50.0, 50.0, 50.0,
+        ])
+        .view([2, 3, 2]);
+        let mask = Tensor::from_slice(&[1i64, 1, 0, 1, 0, 0]).view([2, 3]);
+        let by_dim = chunk_error_by_dim(&predicted, &recorded, &mask);
+        // Dim 0: sample 0 (1 + 1) / 2 = 1, sample 1 4: 2.5. Dim 1: (1 + 5) / 2 = 3 and 4: 3.5.
+        assert_eq!(by_dim.len(), 2);
+        assert!((by_dim[0] - 2.5).abs() < 1e-5, "{by_dim:?}");
+        assert!((by_dim[1] - 3.5).abs() < 1e-5, "{by_dim:?}");
+        // Over both dimensions: (1 + 3) / 2 = 2 for sample 0, 4 for sample 1, mean 3.
+        assert!((mean(&by_dim) - 3.0).abs() < 1e-5, "{by_dim:?}");
     }
 
     #[test]

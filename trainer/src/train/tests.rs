@@ -451,11 +451,47 @@ fn the_probe_scores_what_training_scores_and_each_swap_reaches_the_model() {
             ..sample.clone()
         })
         .collect();
-    let mut probe =
-        ConditioningProbe::new(&checkpoint, Box::new(FixedSource(same)), 4, Device::Cpu).unwrap();
+    let mut probe = ConditioningProbe::new(
+        &checkpoint,
+        Box::new(FixedSource(same.clone())),
+        4,
+        Device::Cpu,
+    )
+    .unwrap();
     let report = probe.run(1).unwrap();
     assert_eq!(report.same_instruction_donors, 4);
     assert_eq!(report.row(Swap::Instruction).act.change, Some((0.0, 0.0)));
+    // The sampled chunks start from the same noise in every condition, so the unchanged
+    // input samples the same chunk, and a second probe samples what the first did.
+    assert_eq!(
+        report.row(Swap::Instruction).chunk_error.change,
+        Some((0.0, 0.0))
+    );
+    let chunk_error = report.row(Swap::None).chunk_error.mean;
+    assert!(
+        chunk_error.is_finite() && chunk_error > 0.0,
+        "{chunk_error}"
+    );
+    assert!(report.constant_chunk_error.mean > 0.0);
+    // Per action dimension, averaging to the overall error.
+    assert_eq!(report.chunk_error_by_dim.len(), 7);
+    assert_eq!(report.constant_chunk_error_by_dim.len(), 7);
+    let by_dim_mean = report.chunk_error_by_dim.iter().sum::<f64>() / 7.0;
+    assert!(
+        (by_dim_mean - chunk_error).abs() < 1e-9,
+        "{by_dim_mean} vs {chunk_error}"
+    );
+    let again = ConditioningProbe::new(
+        &checkpoint,
+        Box::new(FixedSource(same.clone())),
+        4,
+        Device::Cpu,
+    )
+    .unwrap()
+    .run(1)
+    .unwrap();
+    assert_eq!(again.row(Swap::None).chunk_error.mean, chunk_error);
     assert!(report.table().contains("| instruction swapped | "));
+    assert!(report.table().contains("sampled chunk error"));
     std::fs::remove_dir_all(dir).unwrap();
 }
