@@ -94,8 +94,9 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
             &std::fs::read_to_string(out.join("eval").join(&row[0]).join("eval.json")).unwrap(),
         )
         .unwrap();
-        // 4 suites x 1 task x 2 episodes.
+        // 4 suites x 1 task x 2 episodes, chunks sampled as the paper does (scale 1).
         assert_eq!(eval["episodes"].as_array().unwrap().len(), 8, "{}", row[0]);
+        assert_eq!(eval["noise_scale"], 1.0, "{}", row[0]);
         let probe: serde_json::Value = serde_json::from_str(
             &std::fs::read_to_string(out.join("probe").join(format!("{}.json", row[0]))).unwrap(),
         )
@@ -178,13 +179,18 @@ fn the_conditioning_sweep_reuses_a_store_and_sets_its_grid_in_every_trial() {
             ("EVAL_EPISODES", "1"),
             ("EVAL_TASKS", "1"),
             ("EVAL_MAX_STEPS", "2"),
+            ("NOISE_SCALE", "0"),
         ],
     );
-    assert!(first.join("eval/null-action/eval.json").exists());
-    assert!(
-        first.join("eval/random/eval.json").exists(),
-        "no random-weight floor"
-    );
+    // NOISE_SCALE reaches every evaluation, the floor's too.
+    for name in ["null-action", "random"] {
+        let path = first.join("eval").join(name).join("eval.json");
+        assert!(path.exists(), "no evaluation of {name}");
+        let eval: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(eval["noise_scale"], 0.0, "{name}");
+        assert_eq!(eval["random_weights"], name == "random", "{name}");
+    }
     let store = first.join("store");
     let out = std::env::temp_dir().join(format!("sgwam-conditioning-{}", std::process::id()));
     replicate(

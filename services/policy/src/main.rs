@@ -101,6 +101,18 @@ struct EvalArgs {
     out: Option<PathBuf>,
 }
 
+/// `eval.json`: the report and the policy it measured.
+#[derive(serde::Serialize)]
+struct EvalOutput<'a> {
+    checkpoint: &'a std::path::Path,
+    step: u64,
+    random_weights: bool,
+    /// `model.action_expert.inference_noise_scale` of the evaluated policy.
+    noise_scale: f64,
+    #[serde(flatten)]
+    report: &'a sgwam_policy::eval::EvalReport,
+}
+
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -221,17 +233,26 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         report.table(),
         report.grasp_table()
     );
+    let noise_scale = policy.policy.config.action_expert.inference_noise_scale;
     println!(
-        "{} (step {}, {weights}), {} episodes per task:\n{table}",
+        "{} (step {}, {weights}, noise scale {noise_scale}), {} episodes per task:\n{table}",
         args.policy.checkpoint.display(),
         policy.info.step,
         config.episodes_per_task
     );
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        // The report, with what was evaluated: which weights and how chunks were drawn.
+        let output = EvalOutput {
+            checkpoint: &args.policy.checkpoint,
+            step: policy.info.step,
+            random_weights: args.random_weights,
+            noise_scale,
+            report: &report,
+        };
         std::fs::write(
             dir.join("eval.json"),
-            serde_json::to_string_pretty(&report)?,
+            serde_json::to_string_pretty(&output)?,
         )?;
         std::fs::write(dir.join("eval.md"), &table)?;
     }
