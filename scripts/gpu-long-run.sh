@@ -1,0 +1,137 @@
+#!/usr/bin/env bash
+# One long training of the full small SG-WAM in one time-limited call, then its probe and its
+# closed-loop evaluation on the same machine: does more optimisation teach the policy where to
+# go? (docs/replication.md, session 9: after 2000 CPU steps its horizontal chunk error is a
+# constant chunk's.)
+#
+#   scripts/gpu-long-run.sh BIN_DIR WORK_DIR LIMIT_S
+#
+# 1. Writes a training store (EPISODES, default 800, seed 0) and a held-out store (HELD_EPISODES,
+#    80, seed 7) with the simulator's geometry teacher.
+# 2. Times CAL_STEPS (60) training steps, then trains the session-9 config (tiny backbone,
+#    unit-scale token embeddings, expert 128 x 4, tau ~ Beta(1.5, 1), N_q = 8,
+#    lambda_geo = lambda_pred = 0.1; batch BATCH, default 64) for as many steps as fit in
+#    LIMIT_S less RESERVE_S (180), rounded down to ROUND (100) and at least MIN_STEPS (200).
+# 3. Probes the final checkpoint on the held-out store at noise scales 0 and 1, and evaluates it
+#    (EVAL_EPISODES per task, default 2, EVAL_MAX_STEPS 400) and its random-weight floor at each
+#    scale of EVAL_NOISES (default 0).
+# Everything is packed as PACK_TO/trained.tar.gz after training, replaced by
+# PACK_TO/long.tar.gz at the end, so a call cut short still returns its training.
+# DEVICE (cuda) picks the device; the toy settings in tests/tests/gpu_long_run_script.rs run it
+# on CPU.
+set -uo pipefail
+bin=$(cd "${1:?usage: BIN_DIR WORK_DIR LIMIT_S}" && pwd)
+work=${2:?work dir}
+limit=${3:?time limit in seconds}
+mkdir -p "$work" && work=$(cd "$work" && pwd)
+device=${DEVICE:-cuda}
+batch=${BATCH:-64}
+t0=$(date +%s)
+elapsed() { echo $(($(date +%s) - t0)); }
+log() { echo "[$(elapsed)s] $*" | tee -a "$work/log.txt"; }
+torch_lib=$(python3 -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))' 2>/dev/null)
+[ -n "$torch_lib" ] && export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+pack() { # name
+  [ -n "${PACK_TO:-}" ] || return 0
+  mkdir -p "$work/pack"
+  cp "$work"/*.txt "$work"/*.json "$work"/*.log "$work"/run.yaml "$work/pack/" 2>/dev/null
+  [ -f "$work/run/metrics.jsonl" ] && cp "$work/run/metrics.jsonl" "$work/pack/"
+  tar -czf "$PACK_TO/$1.tar.gz" -C "$work" pack
+}
+cache_of() { sed -n 's/^teacher cache: \([^ ]*\) .*/\1/p' "$1"; }
+
+"$bin/sgwam-dataset" synth --out "$work/store" --episodes "${EPISODES:-800}" --seed 0 --image-size 128 \
+  --geometry-teacher 64 >"$work/synth.txt" 2>&1 &
+"$bin/sgwam-dataset" synth --out "$work/held" --episodes "${HELD_EPISODES:-80}" --seed 7 --image-size 128 \
+  --geometry-teacher 64 --threads 4 >"$work/held.txt" 2>&1 &
+wait
+cache=$(cache_of "$work/synth.txt")
+held_cache=$(cache_of "$work/held.txt")
+[ -n "$cache" ] && [ -n "$held_cache" ] || { log "synth failed"; pack long; exit 1; }
+log "stores written"
+
+config() { # steps, warm-up steps, file
+  cat >"$3" <<EOF
+model:
+  backbone: {preset: tiny, embedding_init_std: 1.0}
+  n_dynamics_tokens: 8
+  geometry: {enabled: true, lambda: 0.1, teacher_dim: 64}
+  world_model: {enabled: true, lambda: 0.1, latent_dim: 32, depth: 2, heads: 2, delta: 8, ema_momentum: 0.999}
+  action_expert:
+    horizon: 8
+    action_dim: 7
+    width: 128
+    depth: 4
+    heads: 4
+    interleave_self_attention: true
+    tau_sampling: {kind: beta, alpha: 1.5, beta: 1.0, s: 0.999}
+    inference_steps: 10
+optim:
+  lr_vlm: 3.0e-4
+  lr_modules: 5.0e-4
+  lr_action_expert: 1.0e-3
+  warmup_steps: $2
+train:
+  total_steps: $1
+  batch_size: $batch
+  seed: 0
+  checkpoint_every: $1
+  precision: fp32
+data: {kind: store, url: $work/store, image_size: 128, threads: 8, teacher_cache: $cache}
+EOF
+}
+
+calibration=${CAL_STEPS:-60}
+config "$calibration" 1 "$work/calibration.yaml"
+started=$(date +%s)
+"$bin/sgwam-trainer" train --config "$work/calibration.yaml" --out "$work/calibration" --device "$device" \
+  >"$work/calibration.log" 2>&1
+rc=$?
+took=$(($(date +%s) - started))
+log "calibration: $calibration steps at batch $batch in ${took}s (rc $rc)"
+[ "$rc" = 0 ] || { pack long; exit 1; }
+train_s=$((limit - $(elapsed) - ${RESERVE_S:-180}))
+round=${ROUND:-100}
+steps=$((calibration * train_s / (took > 0 ? took : 1) / round * round))
+if [ "$steps" -lt "${MIN_STEPS:-200}" ]; then
+  log "only $steps steps fit: not training"
+  pack long
+  exit 0
+fi
+config "$steps" $((steps / 20 > 0 ? steps / 20 : 1)) "$work/run.yaml"
+log "training $steps steps for ~${train_s}s"
+timeout $((train_s + 60)) "$bin/sgwam-trainer" train --config "$work/run.yaml" --out "$work/run" \
+  --device "$device" >"$work/run.log" 2>&1
+log "trained (rc $?)"
+pack trained
+checkpoint=$(ls -d "$work"/run/checkpoints/step-* 2>/dev/null | tail -1)
+[ -n "$checkpoint" ] || { log "no checkpoint"; exit 1; }
+
+left() { local s=$((limit - $(elapsed) - 25)); echo $((s > 30 ? s : 30)); }
+for scale in 0 1; do
+  "$bin/sgwam-trainer" probe --checkpoint "$checkpoint" --store "$work/held" --teacher-cache "$held_cache" \
+    --batches "${PROBE_BATCHES:-10}" --batch-size 16 --device "$device" --noise-scale "$scale" \
+    --json-out "$work/probe-noise-$scale.json" >"$work/probe-noise-$scale.txt" 2>&1 &
+done
+evaluate() { # name, noise scale, extra args
+  OMP_NUM_THREADS=4 timeout "$(left)" "$bin/sgwam-policy" eval "$checkpoint" --device "$device" \
+    --episodes-per-task "${EVAL_EPISODES:-2}" --max-steps "${EVAL_MAX_STEPS:-400}" --noise-scale "$2" \
+    --out "$work/eval/$1" "${@:3}" >"$work/eval-$1.txt" 2>&1
+}
+for scale in ${EVAL_NOISES:-0}; do
+  evaluate "trained-noise-$scale" "$scale" &
+  evaluate "random-noise-$scale" "$scale" --random-weights &
+done
+wait
+log "probed and evaluated"
+if [ -n "${PACK_TO:-}" ]; then
+  rm -f "$PACK_TO/trained.tar.gz"
+  mkdir -p "$work/pack/eval"
+  for dir in "$work"/eval/*/; do
+    name=$(basename "$dir")
+    mkdir -p "$work/pack/eval/$name"
+    cp -r "$dir/eval.json" "$dir/strips" "$work/pack/eval/$name/" 2>/dev/null
+  done
+  "$bin/sgwam-trainer" export --checkpoint "$checkpoint" --out "$work/pack/policy" >/dev/null 2>&1
+  pack long
+fi

@@ -1,0 +1,86 @@
+//! `scripts/gpu-long-run.sh` at toy scale on CPU: it writes both stores, calibrates, trains the
+//! session-9 config, probes the final checkpoint at noise scales 0 and 1, evaluates it and its
+//! random-weight floor, and packs everything, so the one-call GPU run works the first time a
+//! machine starts.
+
+use std::path::Path;
+use std::process::Command;
+
+use sgwam_tests::cluster::binary;
+
+fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|err| panic!("reading {}: {err}", path.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
+#[test]
+fn the_long_run_script_trains_probes_evaluates_and_packs() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let scratch = std::env::temp_dir().join(format!("sgwam-long-run-{}", std::process::id()));
+    let (work, pack_to) = (scratch.join("work"), scratch.join("out"));
+    std::fs::create_dir_all(&pack_to).unwrap();
+    let bin = binary("sgwam-trainer").parent().unwrap().to_path_buf();
+    let status = Command::new(root.join("scripts/gpu-long-run.sh"))
+        .args([bin.to_str().unwrap(), work.to_str().unwrap(), "110"])
+        .envs([
+            ("DEVICE", "cpu"),
+            ("BATCH", "2"),
+            ("EPISODES", "6"),
+            ("HELD_EPISODES", "4"),
+            ("CAL_STEPS", "2"),
+            ("RESERVE_S", "90"),
+            ("ROUND", "1"),
+            ("MIN_STEPS", "2"),
+            ("PROBE_BATCHES", "1"),
+            ("EVAL_EPISODES", "1"),
+            ("EVAL_MAX_STEPS", "2"),
+            ("PACK_TO", pack_to.to_str().unwrap()),
+        ])
+        .status()
+        .expect("running scripts/gpu-long-run.sh");
+    assert!(
+        status.success(),
+        "the script failed; see {}",
+        work.display()
+    );
+
+    // The final checkpoint, with the run's own config: the session-9 model on the store the
+    // script wrote, for the calibrated number of steps.
+    let checkpoints: Vec<_> = std::fs::read_dir(work.join("run/checkpoints"))
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .collect();
+    assert_eq!(checkpoints.len(), 1, "{checkpoints:?}");
+    let checkpoint = &checkpoints[0];
+    assert!(checkpoint.join("online.safetensors").exists());
+    let config = json(&checkpoint.join("config.json"));
+    assert_eq!(config["model"]["action_expert"]["width"], 128);
+    assert_eq!(
+        config["model"]["action_expert"]["tau_sampling"]["kind"],
+        "beta"
+    );
+    assert_eq!(config["model"]["backbone"]["embedding_init_std"], 1.0);
+    assert_eq!(config["data"]["url"], work.join("store").to_str().unwrap());
+    let steps = config["train"]["total_steps"].as_u64().unwrap();
+    assert!(steps >= 2, "{steps} steps");
+    assert!(
+        checkpoint.ends_with(format!("step-{steps:08}")),
+        "{checkpoint:?}"
+    );
+    for scale in ["0", "1"] {
+        let probe = json(&work.join(format!("probe-noise-{scale}.json")));
+        assert_eq!(probe["chunk_error_by_dim"].as_array().unwrap().len(), 7);
+    }
+    for name in ["trained-noise-0", "random-noise-0"] {
+        let eval = json(&work.join("eval").join(name).join("eval.json"));
+        assert_eq!(eval["noise_scale"], 0.0, "{name}");
+        assert_eq!(eval["random_weights"], name.starts_with("random"), "{name}");
+        // 4 suites x 10 tasks x 1 episode.
+        assert_eq!(eval["episodes"].as_array().unwrap().len(), 40, "{name}");
+    }
+    // The final pack replaces the one written after training.
+    assert!(pack_to.join("long.tar.gz").exists());
+    assert!(!pack_to.join("trained.tar.gz").exists());
+    std::fs::remove_dir_all(&scratch).ok();
+}
