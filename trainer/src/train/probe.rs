@@ -31,6 +31,7 @@ use super::trainer::{
 use crate::checkpoint::Checkpoint;
 use crate::sgwam::SgWamPolicy;
 use crate::sgwam::batch::{BatchBuilder, TrainingSample};
+use crate::sgwam::policy::TrainingBatch;
 
 /// Which input of every sample is replaced by the next sample's.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -301,10 +302,11 @@ impl ConditioningProbe {
                 .filter(|&i| batch[i].instruction == batch[(i + 1) % batch.len()].instruction)
                 .count();
             for (slot, swap) in Swap::ALL.iter().enumerate() {
-                let (losses, constant) = self.score(&swap.apply(&batch), index)?;
+                let (losses, built) = self.score(&swap.apply(&batch), index)?;
                 scores[slot].push(losses);
+                // Every swap keeps the sample's actions: the constant chunk is scored once.
                 if *swap == Swap::None {
-                    constant_errors.push(constant);
+                    constant_errors.push(constant_chunk_error_by_dim(&built));
                 }
             }
         }
@@ -325,9 +327,8 @@ impl ConditioningProbe {
                 }
             })
             .collect();
-        let overall =
-            |by_dim: &[Vec<f64>]| -> Vec<f64> { by_dim.iter().map(|d| mean(d)).collect() };
-        let (constant_mean, constant_stderr) = mean_and_stderr(&overall(&constant_errors));
+        let constant_overall: Vec<f64> = constant_errors.iter().map(|d| mean(d)).collect();
+        let (constant_mean, constant_stderr) = mean_and_stderr(&constant_overall);
         Ok(ProbeReport {
             batches,
             samples,
@@ -343,30 +344,19 @@ impl ConditioningProbe {
         })
     }
 
-    /// The losses and sampled chunk error of one batch under one condition, and the error
-    /// of the batch's constant chunk. The `index`-th batch's sampling noise is the same in
-    /// every condition.
+    /// The losses and sampled chunk error of one batch under one condition, and the batch
+    /// they were computed on. The `index`-th batch's sampling noise is the same in every
+    /// condition.
     fn score(
         &self,
         samples: &[TrainingSample],
         index: usize,
-    ) -> anyhow::Result<(BatchLosses, Vec<f64>)> {
+    ) -> anyhow::Result<(BatchLosses, TrainingBatch)> {
         let batch = self.builder.build(samples, self.device)?;
         let losses = tch::no_grad(|| self.policy.losses(&batch))?;
         tch::manual_seed(SAMPLING_SEED + index as i64);
         let sampled = self.policy.predict_actions(&batch.current)?;
         let chunk_by_dim = chunk_error_by_dim(&sampled, &batch.actions, &batch.action_mask);
-        let constant = tch::no_grad(|| {
-            let mask = batch.action_mask.to_kind(Kind::Float).unsqueeze(-1);
-            let mean =
-                (&batch.actions * &mask).sum_dim_intlist([0, 1].as_slice(), true, Kind::Float)
-                    / mask.sum(Kind::Float).clamp_min(1.0);
-            chunk_error_by_dim(
-                &mean.expand_as(&batch.actions),
-                &batch.actions,
-                &batch.action_mask,
-            )
-        });
         Ok((
             BatchLosses {
                 act: losses.act.double_value(&[]),
@@ -375,7 +365,7 @@ impl ConditioningProbe {
                 chunk_error: mean(&chunk_by_dim),
                 chunk_by_dim,
             },
-            constant,
+            batch,
         ))
     }
 }
@@ -393,6 +383,18 @@ fn chunk_error_by_dim(predicted: &Tensor, recorded: &Tensor, mask: &Tensor) -> V
         / mask.sum_dim_intlist(1, false, Kind::Float).clamp_min(1.0);
     Vec::<f64>::try_from(per_sample.mean_dim(0, false, Kind::Double))
         .expect("a [A] tensor converts")
+}
+
+/// [`chunk_error_by_dim`] of the constant chunk that repeats the batch's mean valid action.
+fn constant_chunk_error_by_dim(batch: &TrainingBatch) -> Vec<f64> {
+    let mask = batch.action_mask.to_kind(Kind::Float).unsqueeze(-1);
+    let batch_mean = (&batch.actions * &mask).sum_dim_intlist([0, 1].as_slice(), true, Kind::Float)
+        / mask.sum(Kind::Float).clamp_min(1.0);
+    chunk_error_by_dim(
+        &batch_mean.expand_as(&batch.actions),
+        &batch.actions,
+        &batch.action_mask,
+    )
 }
 
 fn mean(values: &[f64]) -> f64 {
