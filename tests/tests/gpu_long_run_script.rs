@@ -21,15 +21,18 @@ fn the_long_run_script_trains_probes_evaluates_and_packs() {
     let (work, pack_to) = (scratch.join("work"), scratch.join("out"));
     std::fs::create_dir_all(&pack_to).unwrap();
     let bin = binary("sgwam-trainer").parent().unwrap().to_path_buf();
+    // The script sizes its training to the time left, so the limit is generous: about 15 s of
+    // training, and evaluations that finish well inside their timeout even on a loaded VM
+    // (at 110 s they were cut off while other tests shared the 2 cores).
     let status = Command::new(root.join("scripts/gpu-long-run.sh"))
-        .args([bin.to_str().unwrap(), work.to_str().unwrap(), "110"])
+        .args([bin.to_str().unwrap(), work.to_str().unwrap(), "200"])
         .envs([
             ("DEVICE", "cpu"),
             ("BATCH", "2"),
             ("EPISODES", "6"),
             ("HELD_EPISODES", "4"),
             ("CAL_STEPS", "2"),
-            ("RESERVE_S", "90"),
+            ("RESERVE_S", "180"),
             ("ROUND", "1"),
             ("MIN_STEPS", "2"),
             ("PROBE_BATCHES", "1"),
