@@ -19,6 +19,7 @@ const PROTO_FILES: &[&str] = &[
 const SERDE_MESSAGES: &[&str] = &[
     ".sgwam.v1.JobSpec",
     ".sgwam.v1.TrainingConfig",
+    ".sgwam.v1.EvaluationSpec",
     ".sgwam.v1.SweepSpec",
     ".sgwam.v1.SearchParameter",
     ".sgwam.v1.EarlyStopping",

@@ -8,7 +8,8 @@
 //! - Pure decisions (no IO, no tokio): [`job_state`] (the state machine), [`scheduler`] (gang
 //!   placement), [`membership`] (workers and liveness), [`validate`] (JobSpec fields),
 //!   [`job_config`] (the resolved trainer config), [`downsample`] and [`curves`] (what a
-//!   loss curve shows), [`restart`] (restart or fail a job whose run failed, and from where).
+//!   loss curve shows), [`restart`] (restart or fail a job whose run failed, and from where),
+//!   [`evaluation`] (a job's evaluation spec, what rank 0 reports against it, its metrics).
 //! - [`store`]: the `JobStore` trait, its sqlx SQLite/Postgres implementation, migrations and
 //!   the conformance suite.
 //! - [`control`]: the operations, sequencing the decisions with IO under one lock.
@@ -24,6 +25,7 @@ pub mod curves;
 pub mod dashboard;
 pub mod downsample;
 pub mod error;
+pub mod evaluation;
 pub mod grpc;
 pub mod ids;
 pub mod job_config;

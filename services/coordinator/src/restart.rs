@@ -36,11 +36,15 @@ pub enum FailureKind {
     NonFinite,
     /// A rank stopped training although nobody told it to.
     UnexpectedStop,
+    /// Training completed but the evaluation of its final checkpoint failed (or rank 0 ended
+    /// the run without reporting it). Never restarted, whatever the policy lists: a new run
+    /// would only resume at the last step and meet the same evaluation.
+    Evaluation,
 }
 
 impl FailureKind {
     /// Every kind.
-    pub const ALL: [FailureKind; 7] = [
+    pub const ALL: [FailureKind; 8] = [
         FailureKind::WorkerLost,
         FailureKind::PeerLost,
         FailureKind::Training,
@@ -48,6 +52,7 @@ impl FailureKind {
         FailureKind::CheckpointUnreadable,
         FailureKind::NonFinite,
         FailureKind::UnexpectedStop,
+        FailureKind::Evaluation,
     ];
 
     /// The stored and configured name (`worker_lost`).
@@ -60,6 +65,7 @@ impl FailureKind {
             FailureKind::CheckpointUnreadable => "checkpoint_unreadable",
             FailureKind::NonFinite => "non_finite",
             FailureKind::UnexpectedStop => "unexpected_stop",
+            FailureKind::Evaluation => "evaluation",
         }
     }
 
@@ -132,6 +138,13 @@ impl RestartPolicy {
                 "restart.uncounted and restart.fatal both list `{kind}`"
             ));
         }
+        if self.uncounted.contains(&FailureKind::Evaluation) {
+            return Err(
+                "restart.uncounted must not list `evaluation`: an evaluation failure is never \
+                 restarted"
+                    .into(),
+            );
+        }
         if self.default_max_restarts > 100 {
             return Err("restart.default_max_restarts must be <= 100".into());
         }
@@ -164,6 +177,15 @@ pub fn decide(
     failure: &RunFailure,
 ) -> RestartDecision {
     let max_restarts = max_restarts.unwrap_or(policy.default_max_restarts);
+    if failure.kind == FailureKind::Evaluation {
+        return RestartDecision::Fail {
+            reason: format!(
+                "{} (training completed and its checkpoints stay listed; an evaluation failure \
+                 is not restarted)",
+                failure.reason
+            ),
+        };
+    }
     if policy.fatal.contains(&failure.kind) {
         return RestartDecision::Fail {
             reason: format!(
@@ -271,6 +293,26 @@ mod tests {
             "{reason}"
         );
         assert!(reason.starts_with("rank 1 (worker w-2) lost"), "{reason}");
+    }
+
+    #[test]
+    fn an_evaluation_failure_is_never_restarted() {
+        // Even a policy that would restart it as uncounted or counted fails the job.
+        let policy = RestartPolicy {
+            fatal: vec![],
+            ..RestartPolicy::default()
+        };
+        let RestartDecision::Fail { reason } =
+            decide(&policy, Some(5), &[], &failure(FailureKind::Evaluation))
+        else {
+            panic!("an evaluation failure must fail the job");
+        };
+        assert!(reason.contains("is not restarted"), "{reason}");
+        let listed = RestartPolicy {
+            uncounted: vec![FailureKind::Evaluation],
+            ..RestartPolicy::default()
+        };
+        assert!(listed.validate().unwrap_err().contains("evaluation"));
     }
 
     #[test]

@@ -8,7 +8,7 @@ use sgwam_proto::v1::{DeviceKind, JobSpec, TrainingConfig};
 use crate::job_config;
 
 /// Backbone presets the trainer knows.
-pub const BACKBONE_PRESETS: &[&str] = &["tiny", "qwen3.5-0.8b"];
+pub const BACKBONE_PRESETS: &[&str] = &["tiny", "tiny-2d", "qwen3.5-0.8b"];
 
 /// URL schemes an object store (or the local file system) can serve.
 const URL_SCHEMES: &[&str] = &[
@@ -119,6 +119,12 @@ pub fn validate_job_spec(spec: Option<&JobSpec>) -> Result<(), Vec<FieldViolatio
         check_training(&mut checker, training);
     }
     check_overrides(&mut checker, spec);
+    if let Some(evaluation) = &spec.evaluation {
+        let prefix = format!("{}.evaluation", checker.prefix);
+        checker
+            .violations
+            .extend(crate::evaluation::check_spec(&prefix, evaluation));
+    }
     if checker.violations.is_empty() {
         Ok(())
     } else {
@@ -348,6 +354,38 @@ mod tests {
             ..minimal()
         };
         assert_eq!(validate_job_spec(Some(&spec)), Ok(()));
+    }
+
+    #[test]
+    fn a_bad_evaluation_is_named_at_submit() {
+        let spec = JobSpec {
+            evaluation: Some(sgwam_proto::v1::EvaluationSpec {
+                suites: vec!["libero_90".into()],
+                episodes_per_task: 0,
+                ..Default::default()
+            }),
+            ..minimal()
+        };
+        let messages = fields(&spec);
+        assert_eq!(
+            messages,
+            [
+                "spec.evaluation.suites[0]: unknown suite `libero_90`, expected one of spatial, \
+                 object, goal, long",
+                "spec.evaluation.episodes_per_task: must be >= 1",
+            ]
+        );
+        let too_many = JobSpec {
+            evaluation: Some(sgwam_proto::v1::EvaluationSpec {
+                episodes_per_task: 1001,
+                ..Default::default()
+            }),
+            ..minimal()
+        };
+        assert_eq!(
+            fields(&too_many),
+            ["spec.evaluation.episodes_per_task: must be <= 1000"]
+        );
     }
 
     #[test]

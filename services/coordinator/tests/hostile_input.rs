@@ -43,6 +43,15 @@ const SPEC_FIELDS: &[&str] = &[
     "overrides",
 ];
 
+/// EvaluationSpec fields, as violations name them after `spec.evaluation.`.
+const EVALUATION_FIELDS: &[&str] = &[
+    "suites[",
+    "episodes_per_task",
+    "tasks_per_suite",
+    "noise_scale",
+    "max_steps",
+];
+
 /// TrainingConfig fields, as violations name them after `spec.training.`.
 const TRAINING_FIELDS: &[&str] = &[
     "backbone_preset",
@@ -186,6 +195,7 @@ fn spec() -> impl Strategy<Value = JobSpec> {
     let rest = (
         prop::option::of(training()),
         prop::collection::hash_map(override_key(), text(), 0..6),
+        prop::option::of(evaluation()),
     );
     (head, places, rest).prop_map(|(h, p, r)| JobSpec {
         name: h.0,
@@ -199,7 +209,32 @@ fn spec() -> impl Strategy<Value = JobSpec> {
         output_url: p.2,
         training: r.0,
         overrides: r.1,
+        evaluation: r.2,
     })
+}
+
+fn evaluation() -> impl Strategy<Value = EvaluationSpec> {
+    let suite = prop_oneof![3 => "spatial|object|goal|long", 1 => text()];
+    (
+        prop::collection::vec(suite, 0..6),
+        any::<u32>(),
+        prop::option::of(any::<u32>()),
+        prop::option::of(any::<u64>()),
+        prop::option::of(number()),
+        prop::option::of(any::<u32>()),
+    )
+        .prop_map(
+            |(suites, episodes_per_task, tasks_per_suite, seed, noise_scale, max_steps)| {
+                EvaluationSpec {
+                    suites,
+                    episodes_per_task,
+                    tasks_per_suite,
+                    seed,
+                    noise_scale,
+                    max_steps,
+                }
+            },
+        )
 }
 
 fn job_id() -> impl Strategy<Value = String> {
@@ -372,6 +407,11 @@ fn names_a_spec_field(field: &str) -> bool {
         return TRAINING_FIELDS
             .iter()
             .any(|name| training.starts_with(name));
+    }
+    if let Some(evaluation) = rest.strip_prefix("evaluation.") {
+        return EVALUATION_FIELDS
+            .iter()
+            .any(|name| evaluation.starts_with(name));
     }
     SPEC_FIELDS.iter().any(|name| rest.starts_with(name))
 }
@@ -620,6 +660,7 @@ const PATHS: &[&str] = &[
     "/sgwam.v1.WorkerService/WatchAssignments",
     "/sgwam.v1.WorkerService/ReportMetrics",
     "/sgwam.v1.WorkerService/ReportCheckpoint",
+    "/sgwam.v1.WorkerService/ReportEvaluation",
     "/sgwam.v1.WorkerService/ReportRunState",
     "/sgwam.v1.WorkerService/PublishRendezvous",
     "/sgwam.v1.WorkerService/GetRendezvous",

@@ -82,6 +82,7 @@ impl Coordinator {
                     resume_checkpoint_uri: resume_checkpoint_uri.clone(),
                     resume_step,
                     job_name: job.spec.name.clone(),
+                    evaluation: job.spec.evaluation.clone().map(Box::new),
                 };
                 let run = AssignedRun {
                     job_id: job.id,

@@ -21,12 +21,13 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tokio::sync::{Mutex, Notify, broadcast, mpsc, watch};
 
 use crate::error::{CoordinatorError, CoordinatorResult};
+use crate::evaluation::EvaluationState;
 use crate::ids::{JobId, RunId, WorkerId};
 use crate::job_state::{JobEvent, next_state};
 use crate::membership::{Membership, StopKind, StopOrder};
 use crate::restart::{self, FailureKind, RestartDecision, RestartPolicy, RunFailure};
 use crate::scheduler::Device;
-use crate::store::{JobRecord, JobStore, JobUpdate, RunFailureRow, SeriesSummary};
+use crate::store::{EvaluationRow, JobRecord, JobStore, JobUpdate, RunFailureRow, SeriesSummary};
 use crate::telemetry::{Gauges, Telemetry};
 pub use jobs::{MetricsQuery, SeriesView};
 pub use loops::spawn_background_tasks;
@@ -78,6 +79,9 @@ pub struct AssignmentData {
     pub resume_step: u64,
     /// Job name, for logs.
     pub job_name: String,
+    /// The evaluation rank 0 runs after the last step, if the spec asks for one (boxed: it is
+    /// rare and would double every stream event's size).
+    pub evaluation: Option<Box<sgwam_proto::v1::EvaluationSpec>>,
 }
 
 /// An order to stop one run.
@@ -107,6 +111,9 @@ pub struct JobView {
     pub record: JobRecord,
     /// Latest progress.
     pub progress: Progress,
+    /// The evaluation its spec asks for (PENDING until rank 0 reports); `None` when the spec
+    /// asks for none.
+    pub evaluation: Option<EvaluationRow>,
 }
 
 /// Latest progress of a job, from its metric series.
@@ -290,7 +297,18 @@ impl Coordinator {
             .and_then(|t| t.total_steps)
             .unwrap_or(0);
         let progress = progress_of(&series, total_steps);
-        Ok(JobView { record, progress })
+        let evaluation = match record.spec.evaluation {
+            Some(_) => Some(shown_evaluation(
+                &record,
+                self.store.get_evaluation(record.id).await?,
+            )),
+            None => None,
+        };
+        Ok(JobView {
+            record,
+            progress,
+            evaluation,
+        })
     }
 
     /// Applies `event` to `job` through the state machine and a compare-and-set in the store.
@@ -534,6 +552,26 @@ fn progress_of(series: &[SeriesSummary], total_steps: u64) -> Progress {
         }
     }
     progress
+}
+
+/// The evaluation of a job that asks for one, as users see it: PENDING before rank 0 reports,
+/// and PENDING again when a run that was evaluating ended (a restart evaluates anew).
+fn shown_evaluation(record: &JobRecord, stored: Option<EvaluationRow>) -> EvaluationRow {
+    let pending = EvaluationRow {
+        job_id: record.id,
+        run_id: record.run_id,
+        state: EvaluationState::Pending,
+        message: String::new(),
+        checkpoint_step: 0,
+        checkpoint_uri: String::new(),
+        suites: Vec::new(),
+        started_ms: 0,
+        finished_ms: 0,
+    };
+    match stored {
+        Some(row) if row.state.is_terminal() || row.run_id == record.run_id => row,
+        _ => pending,
+    }
 }
 
 /// Milliseconds since the Unix epoch.

@@ -14,11 +14,12 @@ use tokio::sync::mpsc;
 use super::jobs::{accepts_reports, check_step};
 use super::{ControlState, Coordinator, StopData, WorkerEvent, now_ms};
 use crate::error::{CoordinatorError, CoordinatorResult};
+use crate::evaluation::{self, EvaluationState, ReportedEvaluation};
 use crate::ids::{JobId, RunId, WorkerId};
 use crate::job_state::{JobEvent, JobState};
 use crate::membership::{Capabilities, StopKind, StopOrder};
 use crate::restart::{FailureKind, RunFailure};
-use crate::store::{CheckpointRow, JobRecord, JobUpdate, MetricSample};
+use crate::store::{CheckpointRow, EvaluationRow, JobRecord, JobUpdate, MetricSample};
 
 /// Retired steps one checkpoint report may name (retention deletes a few at a time).
 const MAX_RETIRED_STEPS: usize = 1024;
@@ -296,6 +297,71 @@ impl Coordinator {
         Ok(checkpoint)
     }
 
+    /// Records rank 0's report on the evaluation of its run's final checkpoint. A DONE report
+    /// also becomes metric points at the checkpoint's step (`eval/success`, per suite ...), so
+    /// curves, trial metrics and sweep objectives see the rates like any other metric.
+    pub async fn report_evaluation(
+        &self,
+        report: RunReport,
+        reported: ReportedEvaluation,
+    ) -> CoordinatorResult<Option<StopData>> {
+        check_step("result.checkpoint_step", reported.checkpoint_step)?;
+        let job = self.current_run(&report).await?;
+        let Some(spec) = &job.spec.evaluation else {
+            return Err(CoordinatorError::FailedPrecondition(format!(
+                "job {} asks for no evaluation",
+                job.id
+            )));
+        };
+        if job.worker_ids.first() != Some(&report.worker_id) {
+            return Err(CoordinatorError::FailedPrecondition(format!(
+                "worker {} is not rank 0 of run {} of job {}: only rank 0 evaluates",
+                report.worker_id, job.run_id, job.id
+            )));
+        }
+        evaluation::check_report(spec, &reported)
+            .map_err(|violation| CoordinatorError::InvalidArgument(vec![violation]))?;
+        let now = now_ms();
+        // A resent RUNNING (or the DONE after it) keeps the time the evaluation started.
+        let started_ms = match self.store.get_evaluation(job.id).await? {
+            Some(previous) if previous.run_id == job.run_id && previous.started_ms > 0 => {
+                previous.started_ms
+            }
+            _ => now,
+        };
+        let row = EvaluationRow {
+            job_id: job.id,
+            run_id: job.run_id,
+            state: reported.state,
+            message: reported.message,
+            checkpoint_step: reported.checkpoint_step,
+            checkpoint_uri: reported.checkpoint_uri,
+            suites: reported.suites,
+            started_ms,
+            finished_ms: if reported.state.is_terminal() { now } else { 0 },
+        };
+        if row.state == EvaluationState::Done {
+            let samples: Vec<MetricSample> = evaluation::metric_values(&row.suites)
+                .into_iter()
+                .map(|(name, value)| MetricSample {
+                    name,
+                    step: row.checkpoint_step,
+                    value,
+                    wall_time_ms: now,
+                })
+                .collect();
+            self.store
+                .append_metrics(job.id, job.run_id, &samples, now)
+                .await?;
+        }
+        // After the metrics: whoever sees DONE also finds its metric points.
+        self.store.upsert_evaluation(&row).await?;
+        tracing::info!(job_id = %job.id, run_id = job.run_id, state = %row.state, step = row.checkpoint_step, message = %row.message, "evaluation reported");
+        self.publish(job.id);
+        let state = self.state.lock().await;
+        Ok(stop_for(&state, &report.worker_id, &job))
+    }
+
     /// Applies a rank's state report to the job and frees the worker when its rank is done.
     pub async fn report_run_state(
         &self,
@@ -328,6 +394,11 @@ impl Coordinator {
                     .insert((job.id, job.run_id, report.worker_id.clone()));
                 self.wake_scheduler();
                 if rank == 0 && job.state.holds_workers() {
+                    if let Some(missing) = self.missing_evaluation(&job).await? {
+                        self.fail_run(&mut state, &job, missing).await?;
+                        let job = self.load_job(job.id).await?;
+                        return Ok(stop_for(&state, &report.worker_id, &job));
+                    }
                     let mut current = job.clone();
                     if current.state == JobState::Scheduled {
                         match self
@@ -372,6 +443,27 @@ impl Coordinator {
         }
         let job = self.load_job(job.id).await?;
         Ok(stop_for(&state, &report.worker_id, &job))
+    }
+
+    /// Why rank 0 of `job`'s current run may not succeed yet: the job asks for an evaluation
+    /// and the run has not reported it DONE (a worker that predates evaluations, or one that
+    /// lost its report). The job then fails as an evaluation failure, never restarted.
+    async fn missing_evaluation(&self, job: &JobRecord) -> CoordinatorResult<Option<RunFailure>> {
+        if job.spec.evaluation.is_none() {
+            return Ok(None);
+        }
+        let done = self
+            .store
+            .get_evaluation(job.id)
+            .await?
+            .is_some_and(|row| row.run_id == job.run_id && row.state == EvaluationState::Done);
+        Ok((!done).then(|| RunFailure {
+            kind: FailureKind::Evaluation,
+            reason: format!(
+                "rank 0 of run {} finished without reporting the evaluation its spec asks for",
+                job.run_id
+            ),
+        }))
     }
 
     /// Publishes a rank's rendezvous payload for a run.

@@ -210,6 +210,27 @@ struct JobJson {
     /// Only for one job: where each run started, for the restart markers.
     #[serde(skip_serializing_if = "Option::is_none")]
     runs: Option<Vec<RunJson>>,
+    /// The evaluation its spec asks for (absent when none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    evaluation: Option<EvaluationJson>,
+}
+
+/// A job's evaluation: its state and, when done, the per-suite rates with intervals.
+#[derive(Debug, Serialize)]
+struct EvaluationJson {
+    state: String,
+    message: String,
+    checkpoint_step: u64,
+    suites: Vec<crate::evaluation::SuiteRates>,
+}
+
+fn evaluation_json(row: crate::store::EvaluationRow) -> EvaluationJson {
+    EvaluationJson {
+        state: row.state.as_str().to_ascii_lowercase(),
+        message: row.message,
+        checkpoint_step: row.checkpoint_step,
+        suites: row.suites,
+    }
 }
 
 #[derive(Debug, Serialize)]
@@ -234,6 +255,7 @@ fn state_name(state: JobState) -> String {
 fn job_json(view: JobView, runs: Option<Vec<RunRecord>>) -> JobJson {
     let record = view.record;
     JobJson {
+        evaluation: view.evaluation.map(evaluation_json),
         job_id: record.id.to_string(),
         world_size: record.world_size(),
         name: record.spec.name,
@@ -400,6 +422,8 @@ struct SweepJson {
     objective_goal: String,
     max_concurrent_trials: u32,
     early_stopping: Option<EarlyStoppingJson>,
+    /// Suites the base job evaluates (empty: no evaluation), one table column each.
+    evaluated_suites: Vec<String>,
     trials: Vec<TrialJson>,
 }
 
@@ -423,6 +447,8 @@ struct TrialJson {
     best_objective: Option<f64>,
     early_stopped: bool,
     stop_reason: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    evaluation: Option<EvaluationJson>,
 }
 
 fn goal_name(goal: crate::sweep::asha::Goal) -> String {
@@ -471,6 +497,13 @@ fn sweep_json(view: SweepView) -> SweepJson {
                 grace_steps: rule.grace_steps,
                 reduction_factor: rule.reduction_factor,
             }),
+        evaluated_suites: record
+            .spec
+            .base
+            .as_ref()
+            .and_then(|base| base.evaluation.as_ref())
+            .map(crate::evaluation::suites_of)
+            .unwrap_or_default(),
         trials: view.trials.into_iter().map(trial_json).collect(),
     }
 }
@@ -487,6 +520,7 @@ fn trial_json(view: TrialView) -> TrialJson {
         best_objective: view.best_objective,
         early_stopped: view.early_stopped,
         stop_reason: view.stop_reason,
+        evaluation: view.evaluation.map(evaluation_json),
     }
 }
 

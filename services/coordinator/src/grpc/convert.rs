@@ -5,10 +5,11 @@ use sgwam_proto::v1 as pb;
 
 use crate::control::{AssignmentData, JobView, SeriesView, StopData};
 use crate::downsample::Point;
+use crate::evaluation::{EvaluationState, Rate};
 use crate::job_state::JobState;
 use crate::membership::StopKind;
 use crate::scheduler::Device;
-use crate::store::CheckpointRow;
+use crate::store::{CheckpointRow, EvaluationRow};
 
 pub(super) fn job(view: JobView) -> pb::Job {
     let record = view.record;
@@ -30,6 +31,41 @@ pub(super) fn job(view: JobView) -> pb::Job {
         }),
         sweep_id: record.sweep_id.unwrap_or_default(),
         spec: Some(record.spec),
+        evaluation: view.evaluation.map(evaluation),
+    }
+}
+
+pub(super) fn evaluation(row: EvaluationRow) -> pb::EvaluationResult {
+    let state = match row.state {
+        EvaluationState::Pending => pb::EvaluationState::Pending,
+        EvaluationState::Running => pb::EvaluationState::Running,
+        EvaluationState::Done => pb::EvaluationState::Done,
+        EvaluationState::Failed => pb::EvaluationState::Failed,
+    };
+    let rate = |rate: Rate| pb::EvaluationRate {
+        successes: rate.successes,
+        episodes: rate.episodes,
+        rate: rate.rate,
+        low: rate.low,
+        high: rate.high,
+    };
+    pb::EvaluationResult {
+        state: state as i32,
+        message: row.message,
+        checkpoint_step: row.checkpoint_step,
+        checkpoint_uri: row.checkpoint_uri,
+        run_id: row.run_id,
+        suites: row
+            .suites
+            .into_iter()
+            .map(|suite| pb::SuiteEvaluation {
+                suite: suite.suite,
+                success: Some(rate(suite.success)),
+                grasp: Some(rate(suite.grasp)),
+            })
+            .collect(),
+        started_unix_ms: row.started_ms,
+        finished_unix_ms: row.finished_ms,
     }
 }
 
@@ -109,6 +145,7 @@ pub(super) fn assignment(data: AssignmentData) -> pb::Assignment {
         resume_checkpoint_uri: data.resume_checkpoint_uri,
         resume_step: data.resume_step,
         job_name: data.job_name,
+        evaluation: data.evaluation.map(|spec| *spec),
     }
 }
 

@@ -180,5 +180,6 @@ fn trial(view: TrialView) -> pb::SweepTrial {
             .collect(),
         step: view.step,
         total_steps: view.total_steps,
+        evaluation: view.evaluation.map(super::convert::evaluation),
     }
 }

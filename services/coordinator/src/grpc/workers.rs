@@ -8,9 +8,9 @@ use sgwam_proto::v1::worker_service_server::WorkerService;
 use sgwam_proto::v1::{
     DeviceKind, GetRendezvousRequest, GetRendezvousResponse, HeartbeatRequest, HeartbeatResponse,
     PublishRendezvousRequest, PublishRendezvousResponse, RegisterRequest, RegisterResponse,
-    ReportCheckpointRequest, ReportCheckpointResponse, ReportMetricsRequest, ReportMetricsResponse,
-    ReportRunStateRequest, ReportRunStateResponse, RunState, WatchAssignmentsRequest,
-    WatchAssignmentsResponse,
+    ReportCheckpointRequest, ReportCheckpointResponse, ReportEvaluationRequest,
+    ReportEvaluationResponse, ReportMetricsRequest, ReportMetricsResponse, ReportRunStateRequest,
+    ReportRunStateResponse, RunState, WatchAssignmentsRequest, WatchAssignmentsResponse,
 };
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
@@ -18,6 +18,7 @@ use tonic::{Request, Response, Status};
 
 use super::{convert, parse_job_id, parse_worker_id, status_of};
 use crate::control::{Coordinator, RankState, RunReport, WorkerEvent};
+use crate::evaluation::{EvaluationState, Rate, ReportedEvaluation, SuiteRates};
 use crate::membership::Capabilities;
 use crate::restart::{FailureKind, RunFailure};
 use crate::scheduler::Device;
@@ -189,6 +190,26 @@ impl WorkerService for WorkerApi {
         }))
     }
 
+    async fn report_evaluation(
+        &self,
+        request: Request<ReportEvaluationRequest>,
+    ) -> Result<Response<ReportEvaluationResponse>, Status> {
+        let request = request.into_inner();
+        let report = run_report(&request.worker_id, &request.job_id, request.run_id)?;
+        let result = request
+            .result
+            .ok_or_else(|| Status::invalid_argument("result: is required"))?;
+        let reported = reported_evaluation(result)?;
+        let stop = self
+            .coordinator
+            .report_evaluation(report, reported)
+            .await
+            .map_err(status_of)?;
+        Ok(Response::new(ReportEvaluationResponse {
+            stop: stop.map(convert::stop),
+        }))
+    }
+
     async fn report_run_state(
         &self,
         request: Request<ReportRunStateRequest>,
@@ -264,10 +285,55 @@ fn failure_kind(value: i32) -> Result<FailureKind, Status> {
         Ok(Wire::Storage) => Ok(FailureKind::Storage),
         Ok(Wire::CheckpointUnreadable) => Ok(FailureKind::CheckpointUnreadable),
         Ok(Wire::NonFinite) => Ok(FailureKind::NonFinite),
+        Ok(Wire::Evaluation) => Ok(FailureKind::Evaluation),
         Err(_) => Err(Status::invalid_argument(format!(
             "failure_kind: unknown failure kind {value}"
         ))),
     }
+}
+
+/// The domain form of a wire evaluation report; the coordinator checks it against the spec.
+fn reported_evaluation(
+    result: sgwam_proto::v1::EvaluationResult,
+) -> Result<ReportedEvaluation, Status> {
+    use sgwam_proto::v1::EvaluationState as Wire;
+    let state = match Wire::try_from(result.state) {
+        Ok(Wire::Running) => EvaluationState::Running,
+        Ok(Wire::Done) => EvaluationState::Done,
+        Ok(Wire::Failed) => EvaluationState::Failed,
+        _ => {
+            return Err(Status::invalid_argument(
+                "result.state: must be RUNNING, DONE or FAILED",
+            ));
+        }
+    };
+    let mut suites = Vec::with_capacity(result.suites.len());
+    for (index, suite) in result.suites.into_iter().enumerate() {
+        let rate = |rate: Option<sgwam_proto::v1::EvaluationRate>, name: &str| {
+            let rate = rate.ok_or_else(|| {
+                Status::invalid_argument(format!("result.suites[{index}].{name}: is required"))
+            })?;
+            Ok::<_, Status>(Rate {
+                successes: rate.successes,
+                episodes: rate.episodes,
+                rate: rate.rate,
+                low: rate.low,
+                high: rate.high,
+            })
+        };
+        suites.push(SuiteRates {
+            success: rate(suite.success, "success")?,
+            grasp: rate(suite.grasp, "grasp")?,
+            suite: suite.suite,
+        });
+    }
+    Ok(ReportedEvaluation {
+        state,
+        message: truncate(&result.message, 4096),
+        checkpoint_step: result.checkpoint_step,
+        checkpoint_uri: result.checkpoint_uri,
+        suites,
+    })
 }
 
 /// Cuts a reason to `max_bytes` on a character boundary.

@@ -7,11 +7,13 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use sgwam_proto::v1::{DeviceKind, JobSpec, TrainingConfig};
+use sgwam_proto::v1::{DeviceKind, EvaluationSpec, JobSpec, TrainingConfig};
 
 use super::{
-    CheckpointRow, JobFilter, JobStore, JobUpdate, MetricSample, NewJob, PointQuery, RunRecord,
+    CheckpointRow, EvaluationRow, JobFilter, JobStore, JobUpdate, MetricSample, NewJob, PointQuery,
+    RunRecord,
 };
+use crate::evaluation::{EvaluationState, Rate, SuiteRates};
 use crate::ids::{JobId, WorkerId};
 use crate::job_state::JobState;
 
@@ -26,6 +28,7 @@ pub async fn run_all(store: &dyn JobStore) {
     series_summary_follows_the_latest_run(store).await;
     late_and_out_of_order_points_merge(store).await;
     checkpoints_round_trip(store).await;
+    evaluation_spec_and_result_round_trip(store).await;
     counts_by_state(store).await;
     if let Some(sweeps) = store.sweep_store() {
         crate::sweep::store_conformance::run_all(store, sweeps.as_ref()).await;
@@ -500,6 +503,108 @@ async fn checkpoints_round_trip(store: &dyn JobStore) {
         .collect();
     assert_eq!(left, [200]);
     assert_eq!(store.list_checkpoints(other, None).await.unwrap().len(), 1);
+}
+
+async fn evaluation_spec_and_result_round_trip(store: &dyn JobStore) {
+    // The spec travels inside the job's spec; every optional field keeps set-versus-unset.
+    let evaluation = EvaluationSpec {
+        suites: vec!["spatial".into(), "long".into()],
+        episodes_per_task: 2,
+        tasks_per_suite: Some(2),
+        seed: Some(7),
+        noise_scale: Some(0.0),
+        max_steps: None,
+    };
+    let job = NewJob {
+        spec: JobSpec {
+            evaluation: Some(evaluation.clone()),
+            ..spec("evaluated", 0)
+        },
+        submitted_ms: 5,
+        sweep_id: None,
+    };
+    let inserted = store.insert_job(job).await.expect("insert_job");
+    let fetched = store
+        .get_job(inserted.id)
+        .await
+        .unwrap()
+        .expect("job exists");
+    assert_eq!(
+        fetched.spec.evaluation,
+        Some(evaluation),
+        "the evaluation spec round-trips with its job"
+    );
+    assert_eq!(
+        store.get_evaluation(inserted.id).await.unwrap(),
+        None,
+        "no result before rank 0 reports"
+    );
+
+    let running = EvaluationRow {
+        job_id: inserted.id,
+        run_id: 1,
+        state: EvaluationState::Running,
+        message: String::new(),
+        checkpoint_step: 1_000,
+        checkpoint_uri: "file:///out/job/step-00001000".into(),
+        suites: Vec::new(),
+        started_ms: 100,
+        finished_ms: 0,
+    };
+    store.upsert_evaluation(&running).await.unwrap();
+    assert_eq!(
+        store.get_evaluation(inserted.id).await.unwrap().as_ref(),
+        Some(&running)
+    );
+    // Values exact in binary, so the comparison after a JSON round trip is exact too.
+    let rate = |successes, episodes| Rate {
+        successes,
+        episodes,
+        rate: f64::from(successes) / f64::from(episodes),
+        low: 0.0,
+        high: 0.75,
+    };
+    let rates = |suite: &str, successes, episodes| SuiteRates {
+        suite: suite.into(),
+        success: rate(successes, episodes),
+        grasp: rate(episodes, episodes),
+    };
+    let done = EvaluationRow {
+        state: EvaluationState::Done,
+        suites: vec![
+            rates("spatial", 1, 4),
+            rates("long", 0, 4),
+            rates("all", 1, 8),
+        ],
+        finished_ms: 200,
+        ..running.clone()
+    };
+    store.upsert_evaluation(&done).await.unwrap();
+    store.upsert_evaluation(&done).await.unwrap();
+    assert_eq!(
+        store.get_evaluation(inserted.id).await.unwrap().as_ref(),
+        Some(&done),
+        "a report replaces the stored one, per-suite rates intact and in order"
+    );
+    let failed = EvaluationRow {
+        run_id: 2,
+        state: EvaluationState::Failed,
+        message: "checkpoint did not load: 'online.safetensors' is truncated".into(),
+        suites: Vec::new(),
+        ..done.clone()
+    };
+    store.upsert_evaluation(&failed).await.unwrap();
+    assert_eq!(
+        store.get_evaluation(inserted.id).await.unwrap().as_ref(),
+        Some(&failed),
+        "a later run's report wins, with its message"
+    );
+    let other = insert(store, "evaluated-other", 0).await;
+    assert_eq!(
+        store.get_evaluation(other).await.unwrap(),
+        None,
+        "results belong to their job only"
+    );
 }
 
 async fn counts_by_state(store: &dyn JobStore) {

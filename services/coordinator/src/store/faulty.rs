@@ -13,8 +13,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use async_trait::async_trait;
 
 use super::{
-    CheckpointRow, JobFilter, JobRecord, JobStore, JobUpdate, MetricSample, NewJob, Point,
-    PointQuery, RunFailureRow, RunRecord, SeriesSummary, StoreError, StoreResult,
+    CheckpointRow, EvaluationRow, JobFilter, JobRecord, JobStore, JobUpdate, MetricSample, NewJob,
+    Point, PointQuery, RunFailureRow, RunRecord, SeriesSummary, StoreError, StoreResult,
 };
 use crate::ids::{JobId, RunId};
 use crate::job_state::JobState;
@@ -181,5 +181,15 @@ impl JobStore for FaultyStore {
     ) -> StoreResult<Vec<CheckpointRow>> {
         self.check()?;
         self.inner.list_checkpoints(job_id, run_id).await
+    }
+
+    async fn upsert_evaluation(&self, evaluation: &EvaluationRow) -> StoreResult<()> {
+        self.check()?;
+        self.inner.upsert_evaluation(evaluation).await
+    }
+
+    async fn get_evaluation(&self, job_id: JobId) -> StoreResult<Option<EvaluationRow>> {
+        self.check()?;
+        self.inner.get_evaluation(job_id).await
     }
 }

@@ -33,6 +33,11 @@ pub(super) const SQLITE: &[Embedded] = &[
         "faults",
         include_str!("../../migrations/sqlite/0003_faults.sql"),
     ),
+    (
+        4,
+        "evaluations",
+        include_str!("../../migrations/sqlite/0004_evaluations.sql"),
+    ),
 ];
 
 /// Postgres migrations, in version order (same versions as SQLite).
@@ -51,6 +56,11 @@ pub(super) const POSTGRES: &[Embedded] = &[
         3,
         "faults",
         include_str!("../../migrations/postgres/0003_faults.sql"),
+    ),
+    (
+        4,
+        "evaluations",
+        include_str!("../../migrations/postgres/0004_evaluations.sql"),
     ),
 ];
 

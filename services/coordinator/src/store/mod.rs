@@ -17,6 +17,7 @@ use async_trait::async_trait;
 use sgwam_proto::v1::JobSpec;
 
 pub use crate::downsample::Point;
+use crate::evaluation::{EvaluationState, SuiteRates};
 use crate::ids::{JobId, RunId, WorkerId};
 use crate::job_state::JobState;
 use crate::restart::FailureKind;
@@ -211,6 +212,30 @@ pub struct CheckpointRow {
     pub created_ms: i64,
 }
 
+/// The evaluation of a job's final checkpoint as stored: one row per job, replaced by every
+/// report of its rank 0 (the latest run's evaluation wins).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvaluationRow {
+    /// The job.
+    pub job_id: JobId,
+    /// The run whose rank 0 reported it.
+    pub run_id: RunId,
+    /// Where it is.
+    pub state: EvaluationState,
+    /// Why it failed ("" otherwise).
+    pub message: String,
+    /// Step of the checkpoint it measures.
+    pub checkpoint_step: u64,
+    /// Where that checkpoint is.
+    pub checkpoint_uri: String,
+    /// When DONE: per suite in the spec's order, then "all".
+    pub suites: Vec<SuiteRates>,
+    /// When it started (ms since the epoch; 0 if it never did).
+    pub started_ms: i64,
+    /// When it ended (0 while it runs).
+    pub finished_ms: i64,
+}
+
 /// Persistent state of the coordinator.
 #[async_trait]
 pub trait JobStore: Send + Sync + 'static {
@@ -279,4 +304,8 @@ pub trait JobStore: Send + Sync + 'static {
         job_id: JobId,
         run_id: Option<RunId>,
     ) -> StoreResult<Vec<CheckpointRow>>;
+    /// Stores the job's evaluation, replacing the one stored before (idempotent).
+    async fn upsert_evaluation(&self, evaluation: &EvaluationRow) -> StoreResult<()>;
+    /// The job's evaluation, if rank 0 reported one.
+    async fn get_evaluation(&self, job_id: JobId) -> StoreResult<Option<EvaluationRow>>;
 }

@@ -18,9 +18,11 @@ use sqlx::sqlite::{
 
 use super::chunk;
 use super::{
-    CheckpointRow, JobFilter, JobRecord, JobStore, JobUpdate, MetricSample, NewJob, Point,
-    PointQuery, RunFailureRow, RunRecord, SeriesSummary, StoreError, StoreResult, migrations,
+    CheckpointRow, EvaluationRow, JobFilter, JobRecord, JobStore, JobUpdate, MetricSample, NewJob,
+    Point, PointQuery, RunFailureRow, RunRecord, SeriesSummary, StoreError, StoreResult,
+    migrations,
 };
+use crate::evaluation::EvaluationState;
 use crate::ids::{JobId, RunId, WorkerId};
 use crate::job_state::JobState;
 use crate::restart::FailureKind;
@@ -74,6 +76,7 @@ type JobRow = (
 type RunRow = (i64, i64, i64, String, i64);
 type SeriesRow = (String, i64, i64, Option<f64>, i64);
 type CheckpointTuple = (i64, i64, i64, String, String, i64);
+type EvaluationTuple = (i64, String, String, i64, String, String, i64, i64);
 
 impl SqlJobStore {
     /// Connects by URL and applies the migrations. `sqlite://path?mode=rwc` (a file, created
@@ -635,6 +638,66 @@ impl JobStore for SqlJobStore {
         }
         Ok(checkpoints)
     }
+
+    async fn upsert_evaluation(&self, evaluation: &EvaluationRow) -> StoreResult<()> {
+        const SQL: &str = "INSERT INTO job_evaluations (job_id, run_id, state, message, \
+                           checkpoint_step, checkpoint_uri, suites_json, started_ms, finished_ms) \
+                           VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) \
+                           ON CONFLICT (job_id) DO UPDATE SET run_id = excluded.run_id, \
+                           state = excluded.state, message = excluded.message, \
+                           checkpoint_step = excluded.checkpoint_step, \
+                           checkpoint_uri = excluded.checkpoint_uri, \
+                           suites_json = excluded.suites_json, \
+                           started_ms = excluded.started_ms, finished_ms = excluded.finished_ms";
+        let suites_json =
+            serde_json::to_string(&evaluation.suites).expect("rates of plain numbers serialize");
+        on_pool!(self, pool => {
+            sqlx::query(SQL)
+                .bind(evaluation.job_id.0)
+                .bind(i64::from(evaluation.run_id))
+                .bind(evaluation.state.as_str())
+                .bind(&evaluation.message)
+                .bind(evaluation.checkpoint_step.min(i64::MAX as u64) as i64)
+                .bind(&evaluation.checkpoint_uri)
+                .bind(&suites_json)
+                .bind(evaluation.started_ms)
+                .bind(evaluation.finished_ms)
+                .execute(pool)
+                .await?;
+        });
+        Ok(())
+    }
+
+    async fn get_evaluation(&self, job_id: JobId) -> StoreResult<Option<EvaluationRow>> {
+        const SQL: &str = "SELECT run_id, state, message, checkpoint_step, checkpoint_uri, \
+                           suites_json, started_ms, finished_ms FROM job_evaluations \
+                           WHERE job_id = $1";
+        let row: Option<EvaluationTuple> = on_pool!(self, pool => {
+            sqlx::query_as(SQL).bind(job_id.0).fetch_optional(pool).await?
+        });
+        row.map(|row| evaluation_from_row(job_id, row)).transpose()
+    }
+}
+
+fn evaluation_from_row(job_id: JobId, row: EvaluationTuple) -> StoreResult<EvaluationRow> {
+    let (run_id, state, message, checkpoint_step, checkpoint_uri, suites_json, started, finished) =
+        row;
+    let state = EvaluationState::parse(&state).ok_or_else(|| {
+        StoreError::Corrupt(format!("job {job_id}: unknown evaluation state `{state}`"))
+    })?;
+    let suites = serde_json::from_str(&suites_json)
+        .map_err(|error| StoreError::Corrupt(format!("job {job_id} evaluation: {error}")))?;
+    Ok(EvaluationRow {
+        job_id,
+        run_id: to_run_id(run_id)?,
+        state,
+        message,
+        checkpoint_step: checkpoint_step as u64,
+        checkpoint_uri,
+        suites,
+        started_ms: started,
+        finished_ms: finished,
+    })
 }
 
 fn job_from_row(row: JobRow) -> StoreResult<JobRecord> {

@@ -30,7 +30,7 @@ use crate::control::{Coordinator, JobView, now_ms};
 use crate::error::CoordinatorError;
 use crate::ids::JobId;
 use crate::job_state::JobState;
-use crate::store::StoreError;
+use crate::store::{EvaluationRow, StoreError};
 use crate::validate::{FieldViolation, validate_job_spec};
 
 /// Least time between two passes that job changes trigger: a running trial reports metrics
@@ -98,6 +98,8 @@ pub struct TrialView {
     pub stop_reason: String,
     /// Early-stopping metric at each rung reached.
     pub rung_values: Vec<Option<f64>>,
+    /// Its job's evaluation, when the sweep's base asks for one.
+    pub evaluation: Option<EvaluationRow>,
 }
 
 /// Sweep operations and the sweep loop. Shared by the gRPC service and the dashboard.
@@ -477,6 +479,7 @@ impl SweepController {
                 state: shown_state(job.as_ref().map(|j| j.record.state), record.state),
                 step: job.as_ref().map_or(0, |j| j.progress.step),
                 total_steps: job.as_ref().map_or(0, |j| j.progress.total_steps),
+                evaluation: job.as_ref().and_then(|j| j.evaluation.clone()),
                 final_metrics: job.map(|j| j.progress.latest_metrics).unwrap_or_default(),
                 best_objective,
                 early_stopped: trial.early_stopped,

@@ -4,6 +4,7 @@
 use sgwam_proto::v1::{MetricGoal, SweepSpec};
 
 use super::asha::{Asha, Goal};
+use crate::evaluation;
 use crate::validate::{FieldViolation, MAX_STEP};
 
 /// Objective when the spec names none: the trainer's total loss.
@@ -76,8 +77,21 @@ pub fn settings_of(spec: &SweepSpec) -> Result<SweepSettings, Vec<FieldViolation
     if objective_metric.len() > 128 {
         fail("spec.objective_metric", "must be at most 128 bytes".into());
     }
+    let evaluated = evaluation::is_evaluation_metric(&objective_metric);
+    if evaluated {
+        let base_evaluation = spec.base.as_ref().and_then(|base| base.evaluation.as_ref());
+        if let Some(problem) = evaluation::objective_problem(&objective_metric, base_evaluation) {
+            fail("spec.objective_metric", problem);
+        }
+    }
+    // A loss is minimized, a success rate maximized.
+    let default_goal = if evaluated {
+        Goal::Maximize
+    } else {
+        Goal::Minimize
+    };
     let objective_goal = match goal_of(spec.objective_goal) {
-        Ok(goal) => goal.unwrap_or(Goal::Minimize),
+        Ok(goal) => goal.unwrap_or(default_goal),
         Err(message) => {
             fail("spec.objective_goal", message);
             Goal::Minimize
@@ -94,6 +108,16 @@ pub fn settings_of(spec: &SweepSpec) -> Result<SweepSettings, Vec<FieldViolation
             fail(
                 "spec.early_stopping.metric",
                 "must be at most 128 bytes".into(),
+            );
+        }
+        if evaluation::is_evaluation_metric(&metric) {
+            fail(
+                "spec.early_stopping.metric",
+                format!(
+                    "must be a training metric, not `{}`: the evaluation runs only after the \
+                     last step, so no rung would see it",
+                    crate::validate::shown(&metric)
+                ),
             );
         }
         let goal = match goal_of(rule.goal) {
@@ -163,7 +187,7 @@ fn goal_of(value: i32) -> Result<Option<Goal>, String> {
 
 #[cfg(test)]
 mod tests {
-    use sgwam_proto::v1::{EarlyStopping, JobSpec};
+    use sgwam_proto::v1::{EarlyStopping, EvaluationSpec, JobSpec};
 
     use super::*;
 
@@ -192,7 +216,7 @@ mod tests {
     #[test]
     fn early_stopping_inherits_the_objective() {
         let settings = settings_of(&SweepSpec {
-            objective_metric: "eval/success".into(),
+            objective_metric: "loss/act".into(),
             objective_goal: MetricGoal::Maximize as i32,
             early_stopping: Some(EarlyStopping {
                 grace_steps: 100,
@@ -204,11 +228,79 @@ mod tests {
         assert_eq!(
             settings.early_stopping,
             Some(Asha {
-                metric: "eval/success".into(),
+                metric: "loss/act".into(),
                 goal: Goal::Maximize,
                 grace_steps: 100,
                 reduction_factor: 3,
             })
+        );
+    }
+
+    fn evaluated_base() -> JobSpec {
+        JobSpec {
+            evaluation: Some(EvaluationSpec {
+                suites: vec!["spatial".into(), "goal".into()],
+                episodes_per_task: 5,
+                ..Default::default()
+            }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn an_evaluation_objective_is_maximized_by_default() {
+        for metric in ["eval/success", "eval/success/goal", "eval/grasp/spatial"] {
+            let settings = settings_of(&SweepSpec {
+                base: Some(evaluated_base()),
+                objective_metric: metric.into(),
+                ..spec()
+            })
+            .unwrap();
+            assert_eq!(settings.objective.goal, Goal::Maximize, "{metric}");
+        }
+    }
+
+    #[test]
+    fn an_evaluation_objective_needs_the_base_to_evaluate_it() {
+        let messages = |spec: SweepSpec| -> Vec<String> {
+            settings_of(&spec)
+                .unwrap_err()
+                .iter()
+                .map(ToString::to_string)
+                .collect()
+        };
+        let unevaluated = messages(SweepSpec {
+            objective_metric: "eval/success".into(),
+            ..spec()
+        });
+        assert_eq!(unevaluated.len(), 1, "{unevaluated:?}");
+        assert!(
+            unevaluated[0]
+                .starts_with("spec.objective_metric: `eval/success` needs spec.base.evaluation"),
+            "{unevaluated:?}"
+        );
+        let other_suite = messages(SweepSpec {
+            base: Some(evaluated_base()),
+            objective_metric: "eval/success/long".into(),
+            ..spec()
+        });
+        assert!(
+            other_suite[0].starts_with("spec.objective_metric: suite `long` is not evaluated"),
+            "{other_suite:?}"
+        );
+        let early = messages(SweepSpec {
+            base: Some(evaluated_base()),
+            objective_metric: "eval/success".into(),
+            early_stopping: Some(EarlyStopping {
+                grace_steps: 10,
+                ..Default::default()
+            }),
+            ..spec()
+        });
+        assert_eq!(early.len(), 1, "{early:?}");
+        assert!(
+            early[0].starts_with("spec.early_stopping.metric: must be a training metric"),
+            "{early:?}"
         );
     }
 

@@ -731,9 +731,23 @@ function metricColumns(sweep) {
   return orderKeys([...names].filter((n) => n.startsWith('loss/')));
 }
 
+/// A trial's success rate in one evaluated suite ("all" for every suite), or undefined.
+function suiteSuccess(trial, suite) {
+  const row = trial.evaluation && trial.evaluation.suites.find((s) => s.suite === suite);
+  return row ? row.success : undefined;
+}
+
+/// `37.5% [13.7, 69.4]`: a rate with its Wilson 95 % interval, in percent.
+function rateText(rate) {
+  const pct = (v) => (100 * v).toFixed(1);
+  return `${pct(rate.rate)}% [${pct(rate.low)}, ${pct(rate.high)}]`;
+}
+
 function renderTrialTable(wrap, sweep, colors) {
   const paths = sweep.parameters;
   const metrics = metricColumns(sweep);
+  // One success column per evaluated suite, then all suites together.
+  const suites = sweep.evaluated_suites.length ? [...sweep.evaluated_suites, 'all'] : [];
   const columns = [
     { key: 'trial', label: 'trial', text: true, value: (t) => t.trial_index },
     { key: 'job', label: 'job', text: true, value: (t) => Number(t.job_id || 0) },
@@ -742,6 +756,8 @@ function renderTrialTable(wrap, sweep, colors) {
     { key: 'step', label: 'step', value: (t) => t.step },
     { key: 'best', label: `best ${sweep.objective_metric}`, value: (t) => t.best_objective },
     ...metrics.map((name) => ({ key: `metric:${name}`, label: `final ${name}`, value: (t) => t.final_metrics[name] })),
+    ...suites.map((suite) => ({ key: `eval:${suite}`, label: `success ${suite}`,
+      value: (t) => suiteSuccess(t, suite)?.rate })),
     { key: 'stopped', label: 'early stop', text: true, value: (t) => (t.early_stopped ? t.stop_reason : '') },
   ];
   const sorter = columns.find((c) => c.key === state.sort.key) || columns[0];
@@ -786,6 +802,12 @@ function renderTrialTable(wrap, sweep, colors) {
     for (const name of metrics) {
       const value = trial.final_metrics[name];
       element('td', { 'data-metric': name }, row, typeof value === 'number' ? formatNumber(value) : '–');
+    }
+    for (const suite of suites) {
+      const rate = suiteSuccess(trial, suite);
+      const evaluation = trial.evaluation;
+      const shown = rate ? rateText(rate) : (evaluation ? evaluation.state : '–');
+      element('td', { 'data-eval': suite, title: evaluation ? evaluation.message : '' }, row, shown);
     }
     element('td', { class: 'text', title: trial.stop_reason }, row, trial.early_stopped ? 'stopped' : '');
   }
