@@ -91,6 +91,9 @@ pub async fn status(client: &mut JobClient, job_id: &str) -> anyhow::Result<()> 
             );
         }
     }
+    if let Some(evaluation) = &job.evaluation {
+        print!("{}", format::evaluation_text(evaluation));
+    }
     Ok(())
 }
 

@@ -2,7 +2,104 @@
 
 use std::fmt::Write;
 
-use sgwam_proto::v1::{CheckpointRecord, Job, JobState, MetricSeries};
+use sgwam_proto::v1::{
+    CheckpointRecord, EvaluationRate, EvaluationResult, EvaluationSpec, EvaluationState, Job,
+    JobState, MetricSeries,
+};
+
+/// The suites an evaluation spec runs, in order (empty means all four, as the coordinator
+/// reads it).
+pub fn evaluated_suites(spec: &EvaluationSpec) -> Vec<String> {
+    if spec.suites.is_empty() {
+        ["spatial", "object", "goal", "long"]
+            .iter()
+            .map(|suite| suite.to_string())
+            .collect()
+    } else {
+        spec.suites.clone()
+    }
+}
+
+/// An evaluation's state in lower case without the prefix (`done`).
+pub fn evaluation_state_name(value: i32) -> String {
+    let name = EvaluationState::try_from(value)
+        .map(|state| state.as_str_name())
+        .unwrap_or("EVALUATION_STATE_UNKNOWN");
+    name.trim_start_matches("EVALUATION_STATE_")
+        .to_ascii_lowercase()
+}
+
+/// A rate in percent with its Wilson 95 % interval: `37.5% [13.7, 69.4]`.
+pub fn rate_text(rate: &EvaluationRate) -> String {
+    format!(
+        "{:.1}% [{:.1}, {:.1}]",
+        100.0 * rate.rate,
+        100.0 * rate.low,
+        100.0 * rate.high
+    )
+}
+
+/// The success cell of one suite ("all" for every suite): the rate with its interval when
+/// the evaluation is done, else its state (`pending`, `running`, `failed`).
+pub fn suite_success_cell(evaluation: Option<&EvaluationResult>, suite: &str) -> String {
+    let Some(evaluation) = evaluation else {
+        return "-".into();
+    };
+    evaluation
+        .suites
+        .iter()
+        .find(|row| row.suite == suite)
+        .and_then(|row| row.success.as_ref())
+        .map(rate_text)
+        .unwrap_or_else(|| evaluation_state_name(evaluation.state))
+}
+
+/// The evaluation block of `sgwam status`: state and checkpoint, then one row per suite with
+/// success and grasp rates, their intervals and the episode counts.
+pub fn evaluation_text(evaluation: &EvaluationResult) -> String {
+    let mut out = String::new();
+    let state = evaluation_state_name(evaluation.state);
+    if evaluation.checkpoint_uri.is_empty() {
+        let _ = writeln!(out, "evaluation {state}");
+    } else {
+        let _ = writeln!(
+            out,
+            "evaluation {state} (step {}, {})",
+            evaluation.checkpoint_step, evaluation.checkpoint_uri
+        );
+    }
+    if !evaluation.message.is_empty() {
+        let _ = writeln!(out, "  {}", evaluation.message);
+    }
+    if evaluation.suites.is_empty() {
+        return out;
+    }
+    let cell = |rate: Option<&EvaluationRate>, text: fn(&EvaluationRate) -> String| {
+        rate.map(text).unwrap_or_else(|| "-".into())
+    };
+    let rows: Vec<Vec<String>> = evaluation
+        .suites
+        .iter()
+        .map(|row| {
+            vec![
+                format!("  {}", row.suite),
+                cell(row.success.as_ref(), rate_text),
+                cell(row.success.as_ref(), |r| {
+                    format!("{}/{}", r.successes, r.episodes)
+                }),
+                cell(row.grasp.as_ref(), rate_text),
+                cell(row.grasp.as_ref(), |r| {
+                    format!("{}/{}", r.successes, r.episodes)
+                }),
+            ]
+        })
+        .collect();
+    out.push_str(&table(
+        &["  SUITE", "SUCCESS", "EPISODES", "GRASP", "EPISODES"],
+        &rows,
+    ));
+    out
+}
 
 /// A job's state in lower case without the prefix (`running`).
 pub fn state_name(value: i32) -> String {
@@ -220,6 +317,59 @@ mod tests {
             series_csv(&[series]),
             "name,step,value,run_id,wall_time_unix_ms\n\"loss,act\",1,0.5,0,9\n"
         );
+    }
+
+    #[test]
+    fn the_evaluation_block_has_a_row_per_suite_with_intervals() {
+        use sgwam_proto::v1::SuiteEvaluation;
+        let rate = |successes, episodes, low, high| EvaluationRate {
+            successes,
+            episodes,
+            rate: f64::from(successes) / f64::from(episodes),
+            low,
+            high,
+        };
+        let evaluation = EvaluationResult {
+            state: EvaluationState::Done as i32,
+            checkpoint_step: 8,
+            checkpoint_uri: "file:///out/step-00000008".into(),
+            suites: vec![
+                SuiteEvaluation {
+                    suite: "spatial".into(),
+                    success: Some(rate(3, 8, 0.137, 0.694)),
+                    grasp: Some(rate(8, 8, 0.676, 1.0)),
+                },
+                SuiteEvaluation {
+                    suite: "all".into(),
+                    success: Some(rate(3, 8, 0.137, 0.694)),
+                    grasp: Some(rate(8, 8, 0.676, 1.0)),
+                },
+            ],
+            ..Default::default()
+        };
+        let text = evaluation_text(&evaluation);
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(
+            lines[0],
+            "evaluation done (step 8, file:///out/step-00000008)"
+        );
+        assert!(lines[1].trim_start().starts_with("SUITE"), "{text}");
+        assert_eq!(
+            lines[2].split_whitespace().collect::<Vec<_>>(),
+            [
+                "spatial", "37.5%", "[13.7,", "69.4]", "3/8", "100.0%", "[67.6,", "100.0]", "8/8"
+            ]
+        );
+        assert_eq!(
+            suite_success_cell(Some(&evaluation), "all"),
+            "37.5% [13.7, 69.4]"
+        );
+        let pending = EvaluationResult {
+            state: EvaluationState::Pending as i32,
+            ..Default::default()
+        };
+        assert_eq!(suite_success_cell(Some(&pending), "spatial"), "pending");
+        assert_eq!(suite_success_cell(None, "spatial"), "-");
     }
 
     #[test]

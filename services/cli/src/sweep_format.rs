@@ -6,7 +6,7 @@ use std::fmt::Write;
 
 use sgwam_proto::v1::{MetricGoal, SearchMethod, Sweep, SweepState, SweepTrial};
 
-use crate::format::{number, state_name, table};
+use crate::format::{evaluated_suites, number, state_name, suite_success_cell, table};
 
 /// A sweep's state in lower case without the prefix (`running`).
 pub fn sweep_state_name(value: i32) -> String {
@@ -25,7 +25,8 @@ pub fn swept_paths(sweep: &Sweep) -> Vec<String> {
         .unwrap_or_default()
 }
 
-/// The objective metric and whether it is maximized (defaults as the coordinator's).
+/// The objective metric and whether it is maximized (defaults as the coordinator's: a loss
+/// is minimized, an evaluation rate `eval/...` maximized).
 pub fn objective(sweep: &Sweep) -> (String, bool) {
     let spec = sweep.spec.clone().unwrap_or_default();
     let metric = if spec.objective_metric.is_empty() {
@@ -33,7 +34,27 @@ pub fn objective(sweep: &Sweep) -> (String, bool) {
     } else {
         spec.objective_metric
     };
-    (metric, spec.objective_goal == MetricGoal::Maximize as i32)
+    let maximize = match MetricGoal::try_from(spec.objective_goal) {
+        Ok(MetricGoal::Maximize) => true,
+        Ok(MetricGoal::Minimize) => false,
+        _ => metric.starts_with("eval/"),
+    };
+    (metric, maximize)
+}
+
+/// The suites the sweep's base job evaluates, then "all"; empty when it evaluates none.
+pub fn evaluation_columns(sweep: &Sweep) -> Vec<String> {
+    let Some(evaluation) = sweep
+        .spec
+        .as_ref()
+        .and_then(|spec| spec.base.as_ref())
+        .and_then(|base| base.evaluation.as_ref())
+    else {
+        return Vec::new();
+    };
+    let mut suites = evaluated_suites(evaluation);
+    suites.push("all".into());
+    suites
 }
 
 /// A trial value as people read it: JSON strings without their quotes.
@@ -151,6 +172,8 @@ pub fn sweep_table(sweep: &Sweep) -> String {
     header.push("RANK".into());
     header.push(format!("BEST {objective_metric}"));
     header.extend(losses.iter().map(|name| format!("FINAL {name}")));
+    let suites = evaluation_columns(sweep);
+    header.extend(suites.iter().map(|suite| format!("SUCCESS {suite}")));
     header.push("EARLY STOP".into());
     let ranks = ranks(&sweep.trials, maximize);
     let rows: Vec<Vec<String>> = sweep
@@ -193,6 +216,9 @@ pub fn sweep_table(sweep: &Sweep) -> String {
                         .unwrap_or_else(|| "-".into()),
                 );
             }
+            for suite in &suites {
+                row.push(suite_success_cell(trial.evaluation.as_ref(), suite));
+            }
             row.push(if trial.early_stopped {
                 "stopped".into()
             } else {
@@ -232,6 +258,17 @@ pub fn sweep_csv(sweep: &Sweep) -> String {
     header.push("early_stopped".into());
     header.push("stop_reason".into());
     header.extend(metrics.iter().map(|name| format!("final {name}")));
+    let suites = evaluation_columns(sweep);
+    if !suites.is_empty() {
+        header.push("evaluation".into());
+    }
+    for suite in &suites {
+        for kind in ["success", "grasp"] {
+            for part in ["", " low", " high", " successes", " episodes"] {
+                header.push(format!("{kind} {suite}{part}"));
+            }
+        }
+    }
     let mut out = String::new();
     let cells: Vec<String> = header.iter().map(|cell| csv_field(cell)).collect();
     let _ = writeln!(out, "{}", cells.join(","));
@@ -269,10 +306,48 @@ pub fn sweep_csv(sweep: &Sweep) -> String {
                     .unwrap_or_default(),
             );
         }
+        if !suites.is_empty() {
+            row.push(
+                trial
+                    .evaluation
+                    .as_ref()
+                    .map(|e| crate::format::evaluation_state_name(e.state))
+                    .unwrap_or_default(),
+            );
+        }
+        for suite in &suites {
+            row.extend(evaluation_cells(trial, suite));
+        }
         let cells: Vec<String> = row.iter().map(|cell| csv_field(cell)).collect();
         let _ = writeln!(out, "{}", cells.join(","));
     }
     out
+}
+
+/// The CSV cells of one suite of a trial: rate, low, high, successes and episodes, for
+/// success then grasp; empty until the evaluation is done.
+fn evaluation_cells(trial: &SweepTrial, suite: &str) -> Vec<String> {
+    let row = trial
+        .evaluation
+        .as_ref()
+        .and_then(|evaluation| evaluation.suites.iter().find(|row| row.suite == suite));
+    let mut cells = Vec::with_capacity(10);
+    for rate in [
+        row.and_then(|r| r.success.as_ref()),
+        row.and_then(|r| r.grasp.as_ref()),
+    ] {
+        match rate {
+            Some(rate) => cells.extend([
+                rate.rate.to_string(),
+                rate.low.to_string(),
+                rate.high.to_string(),
+                rate.successes.to_string(),
+                rate.episodes.to_string(),
+            ]),
+            None => cells.extend(std::iter::repeat_n(String::new(), 5)),
+        }
+    }
+    cells
 }
 
 fn csv_field(text: &str) -> String {
@@ -400,6 +475,114 @@ mod tests {
             ["4", "tiny", "5/5", "1", "0.7000", "1.0000"]
         );
         assert_eq!(cells[2][6], "-", "no best, no rank");
+    }
+
+    fn evaluated_sweep() -> Sweep {
+        use sgwam_proto::v1::{
+            EvaluationRate, EvaluationResult, EvaluationSpec, EvaluationState, JobSpec,
+            SuiteEvaluation,
+        };
+        let mut sweep = sweep();
+        let spec = sweep.spec.as_mut().unwrap();
+        spec.base = Some(JobSpec {
+            evaluation: Some(EvaluationSpec {
+                suites: vec!["spatial".into()],
+                episodes_per_task: 2,
+                ..Default::default()
+            }),
+            ..Default::default()
+        });
+        spec.objective_metric = "eval/success".into();
+        let rate = |successes| EvaluationRate {
+            successes,
+            episodes: 20,
+            rate: f64::from(successes) / 20.0,
+            low: 0.25,
+            high: 0.75,
+        };
+        let suites = |successes| {
+            ["spatial", "all"]
+                .iter()
+                .map(|suite| SuiteEvaluation {
+                    suite: suite.to_string(),
+                    success: Some(rate(successes)),
+                    grasp: Some(rate(20)),
+                })
+                .collect()
+        };
+        sweep.trials[0].evaluation = Some(EvaluationResult {
+            state: EvaluationState::Done as i32,
+            suites: suites(10),
+            ..Default::default()
+        });
+        sweep.trials[1].evaluation = Some(EvaluationResult {
+            state: EvaluationState::Failed as i32,
+            message: "the checkpoint did not load".into(),
+            ..Default::default()
+        });
+        sweep.trials[2].evaluation = Some(EvaluationResult {
+            state: EvaluationState::Pending as i32,
+            ..Default::default()
+        });
+        sweep
+    }
+
+    #[test]
+    fn an_evaluated_sweep_shows_success_per_suite_with_its_interval() {
+        let text = sweep_table(&evaluated_sweep());
+        assert!(
+            text.contains("objective  eval/success (maximize)"),
+            "{text}"
+        );
+        let lines: Vec<&str> = text.lines().collect();
+        let header = lines.iter().position(|l| l.starts_with("TRIAL")).unwrap();
+        assert!(
+            lines[header].contains("SUCCESS spatial") && lines[header].contains("SUCCESS all"),
+            "{}",
+            lines[header]
+        );
+        assert!(
+            lines[header + 1].contains("50.0% [25.0, 75.0]  50.0% [25.0, 75.0]"),
+            "{}",
+            lines[header + 1]
+        );
+        assert!(
+            lines[header + 2].contains("failed"),
+            "{}",
+            lines[header + 2]
+        );
+        assert!(
+            lines[header + 3].contains("pending"),
+            "{}",
+            lines[header + 3]
+        );
+
+        let csv = sweep_csv(&evaluated_sweep());
+        let lines: Vec<&str> = csv.lines().collect();
+        assert!(
+            lines[0].ends_with(
+                "evaluation,success spatial,success spatial low,success spatial high,\
+                 success spatial successes,success spatial episodes,grasp spatial,\
+                 grasp spatial low,grasp spatial high,grasp spatial successes,\
+                 grasp spatial episodes,success all,success all low,success all high,\
+                 success all successes,success all episodes,grasp all,grasp all low,\
+                 grasp all high,grasp all successes,grasp all episodes"
+            ),
+            "{}",
+            lines[0]
+        );
+        assert!(
+            lines[1].ends_with(
+                ",done,0.5,0.25,0.75,10,20,1,0.25,0.75,20,20,0.5,0.25,0.75,10,20,1,0.25,0.75,20,20"
+            ),
+            "{}",
+            lines[1]
+        );
+        assert!(
+            lines[2].ends_with(&format!(",failed{}", ",".repeat(20))),
+            "{}",
+            lines[2]
+        );
     }
 
     #[test]
