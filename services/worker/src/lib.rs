@@ -1,12 +1,15 @@
 //! The worker agent: registers with the coordinator, takes an assignment, joins the job's
 //! collective through the coordinator's rendezvous, runs the trainer, reports metrics,
-//! checkpoints and its run state, and obeys cancellation.
+//! checkpoints and its run state, and obeys cancellation. When the job asks for it, rank 0
+//! then evaluates the final checkpoint on the simulator (`sgwam-policy`'s evaluator) and
+//! reports the rates before it reports success.
 //!
 //! It is the only service that links libtorch (through `sgwam-trainer`). gRPC stays on the
 //! async side; training runs on a blocking thread and talks to it through channels.
 
 pub mod agent;
 pub mod config_check;
+pub mod evaluation;
 pub mod failure;
 pub mod job_config;
 pub mod reporter;

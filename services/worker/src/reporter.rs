@@ -16,8 +16,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use sgwam_proto::v1::{
-    Assignment, FailureKind, MetricPoint, ReportCheckpointRequest, ReportMetricsRequest,
-    ReportRunStateRequest, RunState, StopRun,
+    Assignment, EvaluationResult, FailureKind, MetricPoint, ReportCheckpointRequest,
+    ReportEvaluationRequest, ReportMetricsRequest, ReportRunStateRequest, RunState, StopRun,
 };
 use sgwam_trainer::train::StepMetrics;
 use tonic::{Code, Status};
@@ -198,6 +198,40 @@ impl Reporter {
                 Err(status) => {
                     tracing::warn!(%status, ?state, "reporting the run state failed");
                     return;
+                }
+            }
+        }
+    }
+
+    /// Reports the evaluation of the run's final checkpoint, retrying for up to
+    /// [`FINAL_DELIVERY`]. An error says why the coordinator does not have it: the run must
+    /// not then report SUCCEEDED as if it had.
+    pub async fn evaluation(&self, result: EvaluationResult) -> Result<(), String> {
+        let request = ReportEvaluationRequest {
+            worker_id: self.worker_id.clone(),
+            job_id: self.assignment.job_id.clone(),
+            run_id: self.assignment.run_id,
+            result: Some(result),
+        };
+        let deadline = Instant::now() + FINAL_DELIVERY;
+        let mut pause = FIRST_RETRY;
+        loop {
+            match self.client.clone().report_evaluation(request.clone()).await {
+                Ok(response) => {
+                    self.obey(response.into_inner().stop);
+                    return Ok(());
+                }
+                Err(status) if retryable(&status) && Instant::now() + pause < deadline => {
+                    tracing::warn!(%status, "reporting the evaluation failed; retrying");
+                    tokio::time::sleep(pause).await;
+                    pause = (pause * 2).min(LONGEST_RETRY);
+                }
+                Err(status) => {
+                    tracing::warn!(%status, "reporting the evaluation failed");
+                    return Err(format!(
+                        "the coordinator did not take the evaluation report: {}",
+                        status.message()
+                    ));
                 }
             }
         }

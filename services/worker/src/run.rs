@@ -8,7 +8,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, bail};
 use sgwam_proto::v1::{
-    Assignment, FailureKind, GetRendezvousRequest, MetricPoint, PublishRendezvousRequest, RunState,
+    Assignment, EvaluationResult, EvaluationSpec, EvaluationState, FailureKind,
+    GetRendezvousRequest, MetricPoint, PublishRendezvousRequest, RunState,
 };
 use sgwam_trainer::checkpoint::read_checkpoint;
 use sgwam_trainer::collective::{
@@ -116,13 +117,48 @@ async fn run_traced(
     )
     .await;
     match outcome {
-        Ok(RunOutcome::Completed) => {
-            tracing::info!("run succeeded");
-            reporter
-                .state(RunState::Succeeded, "", FailureKind::Unspecified)
-                .await;
+        Ok((RunOutcome::Completed, final_checkpoint)) => {
+            tracing::info!("training completed");
+            let evaluation = assignment
+                .evaluation
+                .as_ref()
+                .filter(|_| assignment.rank == 0);
+            let evaluated = match evaluation {
+                // Told to stop (cancelled, or the gang failed) as training ended: no evaluation.
+                Some(_) if control.stop.load(Ordering::SeqCst) => {
+                    tracing::info!("run stopped before its evaluation");
+                    reporter
+                        .state(
+                            RunState::Cancelled,
+                            "stopped before its evaluation",
+                            FailureKind::Unspecified,
+                        )
+                        .await;
+                    control.finish();
+                    return;
+                }
+                Some(spec) => {
+                    let checkpoint = final_checkpoint.or_else(|| resumed_checkpoint(&assignment));
+                    evaluate_final(&reporter, spec, checkpoint, config.device).await
+                }
+                None => Ok(()),
+            };
+            match evaluated {
+                Ok(()) => {
+                    tracing::info!("run succeeded");
+                    reporter
+                        .state(RunState::Succeeded, "", FailureKind::Unspecified)
+                        .await;
+                }
+                Err(reason) => {
+                    tracing::error!(error = %reason, "evaluation failed");
+                    reporter
+                        .state(RunState::Failed, &reason, FailureKind::Evaluation)
+                        .await;
+                }
+            }
         }
-        Ok(RunOutcome::Stopped { step }) => {
+        Ok((RunOutcome::Stopped { step }, _)) => {
             tracing::info!(step, "run stopped");
             reporter
                 .state(
@@ -143,6 +179,79 @@ async fn run_traced(
     control.finish();
 }
 
+/// The checkpoint a run ends on: its step and directory.
+type FinalCheckpoint = (u64, PathBuf);
+
+/// The checkpoint the run resumed from, when it wrote none (it resumed at its last step).
+fn resumed_checkpoint(assignment: &Assignment) -> Option<FinalCheckpoint> {
+    if assignment.resume_checkpoint_uri.is_empty() {
+        return None;
+    }
+    let dir = local_path(&assignment.resume_checkpoint_uri).ok()?;
+    Some((assignment.resume_step, dir))
+}
+
+/// Rank 0 after the last step: evaluates the final checkpoint as the job's spec asks and
+/// reports RUNNING, then DONE with the rates (or FAILED with the reason, which is also
+/// returned, so the run fails as an evaluation failure and is not restarted). Once started it
+/// runs to its end even if a stop order arrives: it is bounded by its episodes.
+async fn evaluate_final(
+    reporter: &Reporter,
+    spec: &EvaluationSpec,
+    checkpoint: Option<FinalCheckpoint>,
+    device: Device,
+) -> Result<(), String> {
+    let Some((step, dir)) = checkpoint else {
+        let reason = "the run wrote no checkpoint to evaluate".to_string();
+        reporter.evaluation(failed_result(0, "", &reason)).await?;
+        return Err(reason);
+    };
+    let uri = format!("file://{}", dir.display());
+    let running = EvaluationResult {
+        state: EvaluationState::Running as i32,
+        checkpoint_step: step,
+        checkpoint_uri: uri.clone(),
+        ..Default::default()
+    };
+    reporter.evaluation(running).await?;
+    tracing::info!(step, dir = %dir.display(), "evaluating the final checkpoint");
+    let started = Instant::now();
+    let spec_for_thread = spec.clone();
+    let evaluated =
+        tokio::task::spawn_blocking(move || crate::evaluation::run(&dir, device, &spec_for_thread))
+            .await
+            .map_err(|error| anyhow::anyhow!("the evaluation thread panicked: {error}"))
+            .and_then(|report| report)
+            .and_then(|report| crate::evaluation::done_result(&report, step, &uri));
+    match evaluated {
+        Ok(result) => {
+            tracing::info!(
+                step,
+                seconds = started.elapsed().as_secs_f64(),
+                "evaluation done"
+            );
+            reporter.evaluation(result).await
+        }
+        Err(error) => {
+            let reason = format!("evaluation of step {step}: {error:#}");
+            reporter
+                .evaluation(failed_result(step, &uri, &reason))
+                .await?;
+            Err(reason)
+        }
+    }
+}
+
+fn failed_result(step: u64, uri: &str, reason: &str) -> EvaluationResult {
+    EvaluationResult {
+        state: EvaluationState::Failed as i32,
+        message: reason.chars().take(4000).collect(),
+        checkpoint_step: step,
+        checkpoint_uri: uri.into(),
+        ..Default::default()
+    }
+}
+
 async fn train(
     mut client: Client,
     worker_id: &str,
@@ -150,7 +259,7 @@ async fn train(
     config: &WorkerConfig,
     control: Arc<RunControl>,
     reporter: &Reporter,
-) -> Result<RunOutcome, RunError> {
+) -> Result<(RunOutcome, Option<FinalCheckpoint>), RunError> {
     let data = JobData {
         dataset_url: &assignment.dataset_url,
         teacher_cache_url: &assignment.teacher_cache_url,
@@ -204,6 +313,7 @@ async fn train(
     // Forward reports while the thread trains; batch metric points. A report the coordinator
     // cannot take now (it restarts) stays queued and goes with the next batch.
     let mut last_sent = Instant::now();
+    let mut final_checkpoint = None;
     while let Some(report) = receiver.recv().await {
         match report {
             Report::Metrics(metrics) => {
@@ -220,15 +330,17 @@ async fn train(
                 retired,
             } => {
                 reporter.queue_checkpoint(step, &dir, &metrics, retired);
+                final_checkpoint = Some((step, dir));
                 reporter.flush_once().await;
                 last_sent = Instant::now();
             }
         }
     }
     reporter.flush_all().await;
-    training.await.map_err(|error| {
+    let outcome = training.await.map_err(|error| {
         RunError::training(anyhow::anyhow!("the training thread panicked: {error}"))
-    })?
+    })??;
+    Ok((outcome, final_checkpoint))
 }
 
 /// Joins the run's gradient collective: NCCL among CUDA workers, TCP among CPU workers.
