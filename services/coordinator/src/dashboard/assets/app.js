@@ -637,6 +637,15 @@ async function renderJob(jobId) {
   if (job.sweep_id) facts.push(`trial of sweep ${job.sweep_id}`);
   element('span', { class: 'facts' }, title, facts.join(' · '));
   if (job.failure_reason) element('span', { class: 'facts' }, title, job.failure_reason);
+  if (job.evaluation) {
+    // `evaluation done (step 300): spatial 40.0% [16.8, 68.7] · ... · all ...`
+    const evaluation = job.evaluation;
+    const rates = evaluation.suites.map((s) => `${s.suite} ${rateText(s.success)}`);
+    const head = `evaluation ${evaluation.state}` +
+      (evaluation.checkpoint_step ? ` (step ${evaluation.checkpoint_step})` : '');
+    element('span', { class: 'facts', id: 'job-evaluation', title: evaluation.message }, title,
+      [head, ...rates].join(' · ') + (evaluation.message ? `: ${evaluation.message}` : ''));
+  }
   if (job.sweep_id) {
     const link = element('a', { href: routeHash('sweep', job.sweep_id) }, title, 'open the sweep');
     link.dataset.sweep = job.sweep_id;
