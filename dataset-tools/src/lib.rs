@@ -33,7 +33,7 @@ mod test_support;
 pub use codec::ImageCodec;
 pub use error::{DatasetError, Result};
 pub use image::{ImageSize, RgbImage};
-pub use loader::{AugmentationConfig, Cursor, Loader, LoaderConfig};
+pub use loader::{AugmentationConfig, Cursor, Loader, LoaderConfig, LoaderViews};
 pub use normalize::{Normalization, Normalizer};
 pub use sample::{ACTION_DIM, Action, Batch, Sample, TeacherFeatures};
 pub use store::{

@@ -1,11 +1,16 @@
 //! Synthetic demonstrations: the scripted expert in the tabletop simulator, written as a
 //! store. This is the demo's embedded default dataset.
 //!
-//! Episode `i` runs task `(i / n_suites) % 10` of suite `i % n_suites`, with a layout and
-//! expert noise seeded by `(seed, i, attempt)`; an attempt the expert does not finish within
+//! Episode `i` runs task `(i / n_suites) % 10` of suite `i % n_suites` (or, with
+//! [`SynthConfig::tasks`], the `i % n`-th listed task), with a layout and expert noise seeded
+//! by `(seed, i, attempt)`; an attempt the expert does not finish within
 //! `max_steps` is discarded and retried, as LIBERO keeps only successful demonstrations.
 //! Episodes are simulated and encoded on several threads but written in order, so the store
 //! is the same for any thread count.
+//!
+//! A frame's state is the 8-D proprio state ([`STATE_DIM`]) followed by the simulator's
+//! privileged state ([`PRIVILEGED_STATE_DIM`]: object positions and the task), as LIBERO's
+//! files record the simulator state beside the proprio; camera policies never read it.
 
 use crate::codec::ImageCodec;
 use crate::error::{DatasetError, Result};
@@ -15,7 +20,8 @@ use crate::sample::Action;
 use crate::sim::geometry_teacher::CELL_STATISTICS;
 use crate::sim::render::render_main_points;
 use crate::sim::{
-    STATE_DIM, ScriptedExpert, SimConfig, SimGeometryTeacher, Suite, TASKS_PER_SUITE, TabletopSim,
+    PRIVILEGED_STATE_DIM, STATE_DIM, ScriptedExpert, SimConfig, SimGeometryTeacher, Suite,
+    TASKS_PER_SUITE, TabletopSim,
 };
 use crate::store::{EncodedFrame, ImageOrientation, Manifest, StoreWriter, WriterConfig};
 
@@ -27,6 +33,9 @@ const MAX_ATTEMPTS: u64 = 20;
 pub struct SynthConfig {
     pub episodes: u64,
     pub suites: Vec<Suite>,
+    /// Only these tasks, in turn (a single-task store separates learning where to go from
+    /// learning which task is asked); `None` cycles every task of `suites`.
+    pub tasks: Option<Vec<(Suite, u32)>>,
     pub seed: u64,
     pub image_size: u32,
     pub max_steps: u32,
@@ -45,6 +54,7 @@ impl Default for SynthConfig {
         SynthConfig {
             episodes: 40,
             suites: Suite::ALL.to_vec(),
+            tasks: None,
             seed: 0,
             image_size: 128,
             max_steps: 400,
@@ -72,12 +82,7 @@ pub struct SyntheticEpisode {
 
 /// Simulates episode `index` of a run (retrying failed attempts).
 pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpisode> {
-    if config.suites.is_empty() {
-        return Err(DatasetError::config("suites", "at least one suite"));
-    }
-    let n_suites = config.suites.len() as u64;
-    let suite = config.suites[(index % n_suites) as usize];
-    let task_id = ((index / n_suites) % TASKS_PER_SUITE as u64) as u32;
+    let (suite, task_id) = episode_task(config, index)?;
     let sim_config = SimConfig {
         image_size: config.image_size,
         max_steps: config.max_steps,
@@ -99,11 +104,13 @@ pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpi
                 geometry.push(teacher.cell_statistics(&points, size));
             }
             let action: Action = expert.act(&sim);
+            let mut state = observation.state;
+            state.extend(sim.privileged_state());
             frames.push(EncodedFrame {
                 main: config.codec.encode(&observation.main)?,
                 wrist: config.codec.encode(&observation.wrist)?,
                 action,
-                state: observation.state,
+                state,
             });
             let outcome = sim.step(&action);
             if outcome.success && expert.is_done() {
@@ -128,6 +135,32 @@ pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpi
             suite.name()
         ),
     ))
+}
+
+/// The task of episode `index`.
+fn episode_task(config: &SynthConfig, index: u64) -> Result<(Suite, u32)> {
+    if let Some(tasks) = &config.tasks {
+        if tasks.is_empty() {
+            return Err(DatasetError::config("tasks", "at least one task"));
+        }
+        if let Some((suite, id)) = tasks.iter().find(|(_, id)| *id >= TASKS_PER_SUITE) {
+            return Err(DatasetError::config(
+                "tasks",
+                format!(
+                    "{}:{id}: task ids run from 0 to {}",
+                    suite.name(),
+                    TASKS_PER_SUITE - 1
+                ),
+            ));
+        }
+        return Ok(tasks[(index % tasks.len() as u64) as usize]);
+    }
+    if config.suites.is_empty() {
+        return Err(DatasetError::config("suites", "at least one suite"));
+    }
+    let n_suites = config.suites.len() as u64;
+    let suite = config.suites[(index % n_suites) as usize];
+    Ok((suite, ((index / n_suites) % TASKS_PER_SUITE as u64) as u32))
 }
 
 /// Generates `config.episodes` episodes into a new store at `url`; `progress` is called with
@@ -157,7 +190,21 @@ pub fn write_synthetic_store_with_geometry(
     if config.episodes == 0 {
         return Err(DatasetError::config("episodes", "must be at least 1"));
     }
-    let suites: Vec<&str> = config.suites.iter().map(|s| s.name()).collect();
+    // A bad task list fails before anything is written.
+    episode_task(config, 0)?;
+    let selection = match &config.tasks {
+        Some(tasks) => {
+            let tasks: Vec<String> = tasks
+                .iter()
+                .map(|(suite, id)| format!("{}:{id}", suite.name()))
+                .collect();
+            format!("--tasks {}", tasks.join(","))
+        }
+        None => {
+            let suites: Vec<&str> = config.suites.iter().map(|s| s.name()).collect();
+            format!("--suite {}", suites.join(","))
+        }
+    };
     let mut writer = StoreWriter::create(
         url,
         WriterConfig {
@@ -167,11 +214,10 @@ pub fn write_synthetic_store_with_geometry(
             fps: 20.0,
             main_camera: ImageSize::square(config.image_size),
             wrist_camera: ImageSize::square(config.image_size),
-            state_dim: STATE_DIM,
+            state_dim: STATE_DIM + PRIVILEGED_STATE_DIM,
             created_by: format!(
-                "sgwam-dataset {} synth --suite {} --episodes {} --seed {} --image-size {}",
+                "sgwam-dataset {} synth {selection} --episodes {} --seed {} --image-size {}",
                 env!("CARGO_PKG_VERSION"),
-                suites.join(","),
                 config.episodes,
                 config.seed,
                 config.image_size

@@ -388,3 +388,45 @@ fn a_damaged_shard_fails_the_batch_with_a_message() {
     assert!(err.to_string().contains("damaged shard"), "{err}");
     assert!(err.to_string().contains("episode"), "{err}");
 }
+
+#[test]
+fn views_left_out_are_empty_and_everything_else_is_the_same() {
+    let url = store("views");
+    let full: Vec<Sample> = take(&mut Loader::new(&url, config()).unwrap(), 3)
+        .into_iter()
+        .flatten()
+        .collect();
+    for views in [
+        sgwam_dataset::LoaderViews::Current,
+        sgwam_dataset::LoaderViews::None,
+    ] {
+        let config = LoaderConfig { views, ..config() };
+        let samples: Vec<Sample> = take(&mut Loader::new(&url, config).unwrap(), 3)
+            .into_iter()
+            .flatten()
+            .collect();
+        assert_eq!(samples.len(), full.len());
+        for (sample, reference) in samples.iter().zip(&full) {
+            assert_eq!(
+                (sample.episode, sample.frame),
+                (reference.episode, reference.frame)
+            );
+            assert_eq!(sample.action_chunk, reference.action_chunk);
+            assert_eq!(sample.state, reference.state);
+            assert!(sample.future_main_image.data.is_empty());
+            assert!(sample.future_wrist_image.data.is_empty());
+            let current = views == sgwam_dataset::LoaderViews::Current;
+            assert_eq!(
+                sample.main_image == reference.main_image,
+                current,
+                "{views:?}"
+            );
+            assert_eq!(
+                sample.wrist_image == reference.wrist_image,
+                current,
+                "{views:?}"
+            );
+            assert_eq!(sample.main_image.data.is_empty(), !current);
+        }
+    }
+}

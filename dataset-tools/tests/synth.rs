@@ -29,7 +29,10 @@ fn synthetic_store_round_trips_and_replays() {
     assert_eq!(progress, (1..=8).collect::<Vec<u64>>());
     assert_eq!(manifest.episodes.len(), 8);
     assert_eq!(manifest.main_camera, ImageSize::square(32));
-    assert_eq!(manifest.state_dim, 8);
+    assert_eq!(
+        manifest.state_dim as usize,
+        sgwam_dataset::sim::STATE_DIM + sgwam_dataset::sim::PRIVILEGED_STATE_DIM
+    );
     assert!(validate_store(url, true, |_, _, _| {}).unwrap().is_ok());
 
     let reader = StoreReader::open(url).unwrap();
@@ -60,7 +63,10 @@ fn synthetic_store_round_trips_and_replays() {
                 record.wrist, observation.wrist,
                 "episode {index} frame {frame}"
             );
-            assert_eq!(record.state, observation.state);
+            // The proprio state, then the simulator's privileged state.
+            let mut state = observation.state.clone();
+            state.extend(sim.privileged_state());
+            assert_eq!(record.state, state);
             sim.step(&record.action);
         }
         assert!(sim.success(), "replayed episode {index} succeeds");
@@ -161,4 +167,38 @@ fn the_geometry_teacher_cache_holds_each_frames_scene_geometry() {
         "episode 1's first and last frames have the same geometry"
     );
     std::fs::remove_dir_all(&path).ok();
+}
+
+#[test]
+fn a_task_list_writes_only_those_tasks_and_a_bad_one_writes_nothing() {
+    let path = temp_path("synth-tasks");
+    let url = path.to_str().unwrap();
+    let config = SynthConfig {
+        episodes: 4,
+        tasks: Some(vec![(Suite::Object, 3), (Suite::Long, 0)]),
+        ..config(2)
+    };
+    let manifest = write_synthetic_store(url, &config, |_| {}).unwrap();
+    let expected = [
+        Suite::Object.task(3).instruction,
+        Suite::Long.task(0).instruction,
+    ];
+    let reader = StoreReader::open(url).unwrap();
+    for episode in 0..4 {
+        assert_eq!(
+            reader.instruction(episode).unwrap(),
+            expected[episode as usize % 2]
+        );
+    }
+    assert_eq!(manifest.tasks.len(), 2);
+    assert!(manifest.created_by.contains("--tasks object:3,long:0"));
+
+    let bad = temp_path("synth-bad-task");
+    let config = SynthConfig {
+        tasks: Some(vec![(Suite::Goal, 10)]),
+        ..config
+    };
+    let err = write_synthetic_store(bad.to_str().unwrap(), &config, |_| {}).unwrap_err();
+    assert!(err.to_string().contains("goal:10"), "{err}");
+    assert!(!bad.exists(), "a refused task list wrote {}", bad.display());
 }

@@ -4,9 +4,10 @@
 use std::sync::Arc;
 
 use crate::error::Result;
+use crate::image::ImageSize;
 use crate::image::RgbImage;
 use crate::loader::augment::{ColorJitter, CropWindow};
-use crate::loader::config::LoaderConfig;
+use crate::loader::config::{LoaderConfig, LoaderViews};
 use crate::loader::schedule::SampleKey;
 use crate::normalize::Normalizer;
 use crate::rng::{Rng, derive_seed};
@@ -53,9 +54,18 @@ impl SampleAssembler {
         let future_frame = (key.frame + self.config.delta as u64).min(last);
         let future_clamped = key.frame + self.config.delta as u64 > last;
 
-        let (main, wrist) = reader.read_images(key.episode, key.frame)?;
-        let (future_main, future_wrist) = reader.read_images(key.episode, future_frame)?;
+        let empty = || RgbImage::new(ImageSize::square(0));
+        let (current, future) = match self.config.views {
+            LoaderViews::CurrentAndFuture => (
+                Some(reader.read_images(key.episode, key.frame)?),
+                Some(reader.read_images(key.episode, future_frame)?),
+            ),
+            LoaderViews::Current => (Some(reader.read_images(key.episode, key.frame)?), None),
+            LoaderViews::None => (None, None),
+        };
         let mut rng = Rng::new(derive_seed(&[self.config.seed, epoch, position, 0xA116]));
+        let (main, wrist) = current.unwrap_or_else(|| (empty(), empty()));
+        let (future_main, future_wrist) = future.unwrap_or_else(|| (empty(), empty()));
         let [main_image, future_main_image] =
             self.transform_view([main, future_main], true, &mut rng);
         let [wrist_image, future_wrist_image] =
@@ -106,6 +116,10 @@ impl SampleAssembler {
             .photometric
             .then(|| ColorJitter::sample(augmentation, rng));
         frames.map(|frame| {
+            // A frame the configured views leave out stays empty.
+            if frame.data.is_empty() {
+                return frame;
+            }
             let native_size = frame.size();
             let frame = match crop {
                 Some(window) => window.apply(&frame),

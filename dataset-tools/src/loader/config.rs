@@ -25,6 +25,8 @@ pub struct LoaderConfig {
     pub world_size: usize,
     /// Samples per batch on this rank.
     pub batch_size: usize,
+    /// Which camera frames each sample decodes.
+    pub views: LoaderViews,
     /// Decode threads.
     pub num_threads: usize,
     /// Batches decoded ahead of the consumer; with `batch_size` it bounds memory.
@@ -43,6 +45,20 @@ pub struct LoaderConfig {
     /// When set, the cache must have been built by this teacher (its
     /// `teacher_weights_sha256`, which `teacher-cache` prints).
     pub teacher_sha256: Option<String>,
+}
+
+/// Which camera frames a sample carries; the ones left out are empty (0 x 0) images, and
+/// are neither read nor decoded.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LoaderViews {
+    /// Both views at `t` and at `t + Delta` (SG-WAM: the EMA target reads the future ones).
+    #[default]
+    CurrentAndFuture,
+    /// Both views at `t` only (a policy without a world model).
+    Current,
+    /// No images (a policy of the state alone).
+    None,
 }
 
 /// Training-time image augmentation.
@@ -74,6 +90,7 @@ impl Default for LoaderConfig {
             rank: 0,
             world_size: 1,
             batch_size: 32,
+            views: LoaderViews::CurrentAndFuture,
             num_threads: 4,
             prefetch_batches: 2,
             normalization: Normalization::MinMax,

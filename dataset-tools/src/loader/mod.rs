@@ -7,6 +7,6 @@ pub mod data_loader;
 pub mod pipeline;
 pub mod schedule;
 
-pub use config::{AugmentationConfig, LoaderConfig};
+pub use config::{AugmentationConfig, LoaderConfig, LoaderViews};
 pub use data_loader::Loader;
 pub use schedule::{Cursor, SampleKey, Schedule};

@@ -11,6 +11,19 @@ use crate::sim::world::{Gripper, Object, World};
 /// Proprio state size: eef xyz, axis-angle (0, 0, yaw), two finger positions (LIBERO's 8-D).
 pub const STATE_DIM: usize = 8;
 
+/// Object slots of the privileged state: the most objects any task puts on the table (the
+/// `goal` suite's scene).
+pub const MAX_OBJECTS: usize = 6;
+
+/// Gripper values of the privileged state: x, y, z, sin yaw, cos yaw, opening, holding.
+const PRIVILEGED_GRIPPER_DIM: usize = 7;
+
+/// Size of [`TabletopSim::privileged_state`]: the gripper, every object slot's position, and
+/// the task as a one-hot over the 40 tasks of the four suites.
+pub const PRIVILEGED_STATE_DIM: usize = PRIVILEGED_GRIPPER_DIM
+    + 3 * MAX_OBJECTS
+    + crate::sim::Suite::ALL.len() * crate::sim::TASKS_PER_SUITE as usize;
+
 /// Simulator settings.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct SimConfig {
@@ -177,6 +190,36 @@ impl TabletopSim {
         ]
     }
 
+    /// The simulator's ground truth, what no camera policy sees: the gripper
+    /// (`x, y, z, sin yaw, cos yaw, opening, holding`), the `x, y, z` of each of the task's
+    /// objects in the task's order (zeros for the slots a task leaves empty), and the task as
+    /// a one-hot of `suite * 10 + task_id`. Like LIBERO's recorded `states` (the MuJoCo
+    /// state), it is for privileged baselines and analysis; the positive control that shows
+    /// the suites admit a learned policy reads it ([`PRIVILEGED_STATE_DIM`] values).
+    pub fn privileged_state(&self) -> Vec<f32> {
+        let g = &self.world.gripper;
+        let mut state = Vec::with_capacity(PRIVILEGED_STATE_DIM);
+        state.extend([
+            g.x,
+            g.y,
+            g.z,
+            g.yaw.sin(),
+            g.yaw.cos(),
+            g.opening,
+            f32::from(u8::from(g.holding.is_some())),
+        ]);
+        for slot in 0..MAX_OBJECTS {
+            match self.world.objects.get(slot) {
+                Some(object) => state.extend([object.x, object.y, object.z]),
+                None => state.extend([0.0; 3]),
+            }
+        }
+        let task = self.task.suite as usize * TASKS_PER_SUITE_USIZE + self.task.task_id as usize;
+        let tasks = PRIVILEGED_STATE_DIM - state.len();
+        state.extend((0..tasks).map(|i| f32::from(u8::from(i == task))));
+        state
+    }
+
     /// Whether every goal holds now.
     pub fn success(&self) -> bool {
         (0..self.goals.len()).all(|i| self.goal_done(i))
@@ -221,6 +264,8 @@ impl TabletopSim {
         self.steps
     }
 }
+
+const TASKS_PER_SUITE_USIZE: usize = crate::sim::TASKS_PER_SUITE as usize;
 
 /// Whether (x, y) lies in a region of the table.
 pub fn in_region(region: Region, x: f32, y: f32) -> bool {

@@ -10,7 +10,10 @@ pub mod render;
 pub mod tasks;
 pub mod world;
 
-pub use env::{Observation, ResolvedGoal, STATE_DIM, SimConfig, StepOutcome, TabletopSim};
+pub use env::{
+    MAX_OBJECTS, Observation, PRIVILEGED_STATE_DIM, ResolvedGoal, STATE_DIM, SimConfig,
+    StepOutcome, TabletopSim,
+};
 pub use expert::ScriptedExpert;
 pub use geometry_teacher::SimGeometryTeacher;
 pub use tasks::{Suite, TASKS_PER_SUITE, TaskSpec};

@@ -168,3 +168,47 @@ fn perturbed_layouts_and_gripper_starts_change_the_scene_and_stay_solvable() {
         "expert solved {solved}/{total} perturbed episodes"
     );
 }
+
+#[test]
+fn the_privileged_state_holds_the_gripper_every_object_and_the_task() {
+    let config = SimConfig {
+        image_size: 16,
+        max_steps: 50,
+    };
+    for suite in Suite::ALL {
+        for task_id in 0..crate::sim::TASKS_PER_SUITE {
+            let task = suite.task(task_id);
+            assert!(
+                task.objects.len() <= crate::sim::MAX_OBJECTS,
+                "{} task {task_id} has {} objects",
+                suite.name(),
+                task.objects.len()
+            );
+            let mut sim = TabletopSim::new(config, task.clone(), 5);
+            let mut expert = ScriptedExpert::new(5);
+            for _ in 0..30 {
+                let action = expert.act(&sim);
+                sim.step(&action);
+            }
+            let state = sim.privileged_state();
+            assert_eq!(state.len(), crate::sim::PRIVILEGED_STATE_DIM);
+            let g = &sim.world().gripper;
+            assert_eq!(&state[..3], &[g.x, g.y, g.z]);
+            assert!((state[3] - g.yaw.sin()).abs() < 1e-6 && (state[4] - g.yaw.cos()).abs() < 1e-6);
+            assert_eq!(state[5], g.opening);
+            assert_eq!(state[6], f32::from(u8::from(g.holding.is_some())));
+            for slot in 0..crate::sim::MAX_OBJECTS {
+                let values = &state[7 + 3 * slot..10 + 3 * slot];
+                match sim.world().objects.get(slot) {
+                    Some(o) => assert_eq!(values, &[o.x, o.y, o.z]),
+                    None => assert_eq!(values, &[0.0; 3]),
+                }
+            }
+            let one_hot = &state[7 + 3 * crate::sim::MAX_OBJECTS..];
+            assert_eq!(one_hot.len(), 40);
+            let hot: Vec<usize> = (0..40).filter(|&i| one_hot[i] == 1.0).collect();
+            assert_eq!(hot, vec![suite as usize * 10 + task_id as usize]);
+            assert_eq!(one_hot.iter().sum::<f32>(), 1.0);
+        }
+    }
+}

@@ -23,6 +23,10 @@ pub struct SynthArgs {
     /// Comma-separated suites: spatial, object, goal, long, or all.
     #[arg(long, default_value = "all")]
     suite: String,
+    /// Only these tasks, in turn, as SUITE:ID (comma-separated, e.g. `spatial:0` for a
+    /// single-task store); replaces --suite.
+    #[arg(long, conflicts_with = "suite")]
+    tasks: Option<String>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Side of both square camera images.
@@ -58,6 +62,21 @@ pub fn parse_codec(text: &str) -> anyhow::Result<ImageCodec> {
     }
 }
 
+/// Parses `spatial:0,object:3`.
+pub fn parse_tasks(text: &str) -> anyhow::Result<Vec<(Suite, u32)>> {
+    text.split(',')
+        .map(|item| {
+            let (suite, id) = item.trim().split_once(':').with_context(|| {
+                format!("--tasks: {item:?} is not SUITE:ID (for example spatial:0)")
+            })?;
+            let id: u32 = id
+                .parse()
+                .with_context(|| format!("--tasks: {item:?}: the task id is not a number"))?;
+            Ok((suite.parse::<Suite>()?, id))
+        })
+        .collect()
+}
+
 /// Parses a comma-separated suite list, `all` meaning all four.
 pub fn parse_suites(text: &str) -> anyhow::Result<Vec<Suite>> {
     if text == "all" {
@@ -73,6 +92,7 @@ pub fn run(args: SynthArgs) -> anyhow::Result<ExitCode> {
     let config = SynthConfig {
         episodes: args.episodes,
         suites: parse_suites(&args.suite)?,
+        tasks: args.tasks.as_deref().map(parse_tasks).transpose()?,
         seed: args.seed,
         image_size: args.image_size,
         codec: parse_codec(&args.codec)?,
