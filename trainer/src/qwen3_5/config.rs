@@ -118,6 +118,10 @@ pub struct VisionConfig {
     pub out_hidden_size: i64,
     #[serde(default = "default_num_position_embeddings")]
     pub num_position_embeddings: i64,
+    /// Standard deviation of a random-init tower's learned position embedding
+    /// (transformers' `initializer_range`, 0.02). Irrelevant once weights are loaded.
+    #[serde(default = "default_initializer_range")]
+    pub initializer_range: f64,
     /// Base of the axial 2-D rotary frequencies.
     #[serde(default, alias = "rope_scaling")]
     pub rope_parameters: Option<VisionRopeParameters>,
@@ -215,6 +219,7 @@ impl Qwen3_5Config {
                 temporal_patch_size: 2,
                 out_hidden_size: 1024,
                 num_position_embeddings: 2304,
+                initializer_range: default_initializer_range(),
                 rope_parameters: None,
             },
             image_token_id: default_image_token_id(),
@@ -276,6 +281,7 @@ impl Qwen3_5Config {
                 temporal_patch_size: 2,
                 out_hidden_size: 128,
                 num_position_embeddings: 256,
+                initializer_range: default_initializer_range(),
                 rope_parameters: None,
             },
             image_token_id: bt::IMAGE_PAD_ID,
@@ -286,15 +292,42 @@ impl Qwen3_5Config {
         }
     }
 
-    /// A named preset: `qwen3.5-0.8b` or `tiny`.
+    /// [`Self::tiny`] with a usable position signal for image tokens, for small policies
+    /// that must localise from random initialisation. `tiny` rotates 8 of its 32 head
+    /// dimensions at base 1e7, so neighbouring merged image cells differ by 0.018 rad in
+    /// height and 3e-4 rad in width (0.8B: about 0.6 and 0.4); here every dimension rotates,
+    /// at base 1e4, with the 16 frequencies shared out t/h/w as [6, 5, 5], which separates
+    /// any two cells of an 8 x 8 grid about as well as 0.8B does. The vision tower's learned
+    /// position embedding starts at 0.3, the scale of its patch features, not 0.02.
+    pub fn tiny_2d() -> Self {
+        let mut config = Self::tiny();
+        config.text_config.rope_parameters = Some(TextRopeParameters {
+            rope_theta: 10_000.0,
+            partial_rotary_factor: 1.0,
+            mrope_section: vec![6, 5, 5],
+            mrope_interleaved: true,
+            rope_type: "default".into(),
+        });
+        config.vision_config.initializer_range = 0.3;
+        config
+    }
+
+    /// The names [`Self::preset`] knows.
+    pub const PRESETS: [&'static str; 3] = ["qwen3.5-0.8b", "tiny", "tiny-2d"];
+
+    /// A named preset: `qwen3.5-0.8b`, `tiny` or `tiny-2d`.
     pub fn preset(name: &str) -> Result<Self, ModelError> {
         match name {
             "qwen3.5-0.8b" | "0.8b" => Ok(Self::qwen3_5_0p8b()),
             "tiny" => Ok(Self::tiny()),
+            "tiny-2d" => Ok(Self::tiny_2d()),
             other => Err(ModelError::Config {
                 file: None,
                 key: "preset".into(),
-                message: format!("unknown preset `{other}` (known: qwen3.5-0.8b, tiny)"),
+                message: format!(
+                    "unknown preset `{other}` (known: {})",
+                    Self::PRESETS.join(", ")
+                ),
             }),
         }
     }

@@ -140,6 +140,53 @@ pub fn apply_vision_rotary(q: &Tensor, k: &Tensor, cos: &Tensor, sin: &Tensor) -
 mod tests {
     use super::*;
 
+    /// The smallest chord distance `sqrt(Σ_f |e^{iθ_f(a)} − e^{iθ_f(b)}|²)` between the
+    /// rotations of any two cells of a `side` x `side` merged image grid: how well the
+    /// decoder's attention can tell image positions apart.
+    fn closest_cells(config: &Qwen3_5Config, side: i64) -> f64 {
+        let rope = TextRotaryEmbedding::new(config);
+        let start = 5; // an image after a few text tokens: t = p, h = p + row, w = p + column
+        let cells: Vec<(i64, i64)> = (0..side)
+            .flat_map(|r| (0..side).map(move |c| (r, c)))
+            .collect();
+        let axes: Vec<i64> = [
+            cells.iter().map(|_| start).collect::<Vec<_>>(),
+            cells.iter().map(|&(r, _)| start + r).collect(),
+            cells.iter().map(|&(_, c)| start + c).collect(),
+        ]
+        .concat();
+        let positions = Tensor::from_slice(&axes).view([3, 1, cells.len() as i64]);
+        let (cos, sin) = rope.cos_sin(&positions, Kind::Double);
+        let half = cos.size()[2] / 2;
+        let (cos, sin) = (cos.get(0).narrow(1, 0, half), sin.get(0).narrow(1, 0, half));
+        let mut closest = f64::INFINITY;
+        for a in 0..cells.len() as i64 {
+            for b in a + 1..cells.len() as i64 {
+                let d = (cos.get(a) - cos.get(b)).square().sum(Kind::Double)
+                    + (sin.get(a) - sin.get(b)).square().sum(Kind::Double);
+                closest = closest.min(d.sqrt().double_value(&[]));
+            }
+        }
+        closest
+    }
+
+    #[test]
+    fn tiny_2d_gives_distinct_rotations_to_distinct_image_cells() {
+        // `tiny` barely separates neighbouring columns (3e-4 rad a token); `tiny-2d` does
+        // about as well as the 0.8B model on the 8 x 8 grid of a 256-pixel view.
+        let tiny = closest_cells(&Qwen3_5Config::tiny(), 8);
+        let tiny_2d = closest_cells(&Qwen3_5Config::tiny_2d(), 8);
+        let full = closest_cells(&Qwen3_5Config::qwen3_5_0p8b(), 8);
+        assert!(tiny < 1e-3, "tiny: {tiny}");
+        assert!(tiny_2d > 0.3, "tiny-2d: {tiny_2d}");
+        assert!(
+            tiny_2d > 0.75 * full,
+            "tiny-2d {tiny_2d} against 0.8B {full}"
+        );
+        assert_eq!(Qwen3_5Config::tiny_2d().rotary_dim(), 32);
+        Qwen3_5Config::tiny_2d().validate().unwrap();
+    }
+
     #[test]
     fn the_0p8b_layout_interleaves_h_and_w() {
         let rope = TextRotaryEmbedding::new(&Qwen3_5Config::qwen3_5_0p8b());

@@ -238,7 +238,7 @@ impl VisionTower {
                 &[vision.num_position_embeddings, e],
                 nn::Init::Randn {
                     mean: 0.0,
-                    stdev: 0.02,
+                    stdev: vision.initializer_range,
                 },
             ),
             blocks: (0..vision.depth)
