@@ -7,10 +7,13 @@
 //! - [`preprocess`]: images and instructions to model inputs, as transformers' processor.
 //! - [`weights`]: loading safetensors checkpoints (single file or sharded) by tensor name.
 //! - [`vggt`]: the frozen VGGT geometry teacher and the teacher-feature cache builder.
+//! - [`baselines`]: the positive controls (privileged-state MLP, pixel ResNet) the same
+//!   trainer, serving and evaluation run beside SG-WAM.
 //! - [`aten_ext`]: ATen functions tch does not bind (fused AdamW, `_foreach_*`, allocator
 //!   counters), compiled from `csrc/aten_ext.cpp`.
 
 pub mod aten_ext;
+pub mod baselines;
 pub mod checkpoint;
 pub mod collective;
 pub mod error;

@@ -12,15 +12,17 @@ use anyhow::Context;
 use sgwam_dataset::{ImageSize, Normalizer, StoreReader};
 use tch::{Device, Kind};
 
+use crate::baselines::{BaselineBatchBuilder, BaselinePolicy};
 use crate::checkpoint::read_checkpoint;
 use crate::preprocess::{
     self, ImageProcessorConfig, PaddingSide, PromptSample, QwenTokenizer, RgbImage,
 };
-use crate::sgwam::SgWamPolicy;
 use crate::sgwam::policy::DEPLOYED_WEIGHTS;
+use crate::sgwam::{SgWamConfig, SgWamPolicy};
 use crate::train::TrainConfig;
 use crate::train::config::DataConfig;
-use crate::train::trainer::{ONLINE_FILE, checkpoint_architecture, copy_into};
+use crate::train::model::Policy;
+use crate::train::trainer::{ONLINE_FILE, checkpoint_architecture, checkpoint_config, copy_into};
 
 /// Camera views per request: the main view, then the wrist view (the order of training).
 pub const VIEWS: usize = 2;
@@ -31,6 +33,10 @@ pub struct PolicyInput {
     /// Main view, then wrist view, RGB of any size.
     pub images: Vec<sgwam_dataset::RgbImage>,
     pub instruction: String,
+    /// The environment's state in the store's units (for a synthetic store: proprio, then
+    /// the simulator's privileged state); empty when the client sends none. Only the
+    /// state baseline reads it.
+    pub state: Vec<f32>,
 }
 
 /// Where the served policy came from, and how it maps its outputs back to actions.
@@ -42,13 +48,16 @@ pub struct ServedPolicyInfo {
     /// Square side both views are resized to before the processor; `None` keeps them as
     /// they come (the generated source and exported policies without a store).
     pub image_size: Option<u32>,
-    /// Undoes the store's action normalisation; `None` answers in normalised units.
+    /// Undoes the store's action normalisation (and normalises a state baseline's input);
+    /// `None` answers in normalised units.
     pub normalizer: Option<Normalizer>,
 }
 
 /// A deployed policy ready to answer observations.
 pub struct ServedPolicy {
-    pub policy: SgWamPolicy,
+    pub policy: Policy,
+    /// The model configuration (`model.kind`, the chunk's shape).
+    pub model: SgWamConfig,
     pub info: ServedPolicyInfo,
     tokenizer: QwenTokenizer,
     image_config: ImageProcessorConfig,
@@ -61,6 +70,30 @@ pub fn policy_from_checkpoint(
     device: Device,
 ) -> anyhow::Result<(SgWamPolicy, TrainConfig, u64)> {
     checkpoint_policy(dir, device, true)
+}
+
+/// A checkpoint's policy of any `model.kind`, its config and its step; with `load_weights`
+/// false the same architecture with fresh random weights (the evaluator's floor).
+fn any_checkpoint_policy(
+    dir: &Path,
+    device: Device,
+    load_weights: bool,
+) -> anyhow::Result<(Policy, TrainConfig, u64)> {
+    let checkpoint = read_checkpoint(dir)?;
+    let config = checkpoint_config(&checkpoint)?;
+    if !config.model.kind.is_baseline() {
+        let (policy, config, step) = checkpoint_policy(dir, device, load_weights)?;
+        return Ok((Policy::SgWam(policy), config, step));
+    }
+    let policy = BaselinePolicy::new(&config.model, device)?;
+    if load_weights {
+        copy_into(
+            &policy.variables(),
+            &checkpoint.tensor_map(ONLINE_FILE)?,
+            ONLINE_FILE,
+        )?;
+    }
+    Ok((Policy::Baseline(policy), config, checkpoint.step))
 }
 
 /// [`policy_from_checkpoint`], or with `load_weights` false the same architecture with
@@ -112,9 +145,9 @@ impl ServedPolicy {
         load_weights: bool,
     ) -> anyhow::Result<Self> {
         let (policy, info) = if dir.join(DEPLOYED_WEIGHTS).exists() {
-            let policy = SgWamPolicy::load_deployed(dir, device)?;
+            let policy = Policy::SgWam(SgWamPolicy::load_deployed(dir, device)?);
             let normalizer = store_url
-                .map(|url| store_normalizer(url, Default::default()))
+                .map(|url| store_normalizer(url, Default::default(), false))
                 .transpose()?;
             let info = ServedPolicyInfo {
                 source: dir.to_path_buf(),
@@ -124,7 +157,8 @@ impl ServedPolicy {
             };
             (policy, info)
         } else {
-            let (policy, config, step) = checkpoint_policy(dir, device, load_weights)?;
+            let (policy, config, step) = any_checkpoint_policy(dir, device, load_weights)?;
+            let with_state = config.model.kind.reads_state(&config.model.baseline);
             let (image_size, normalizer) = match config.data {
                 DataConfig::Store {
                     url,
@@ -135,7 +169,7 @@ impl ServedPolicy {
                     let url = store_url.unwrap_or(url.as_str());
                     (
                         Some(image_size),
-                        Some(store_normalizer(url, normalization)?),
+                        Some(store_normalizer(url, normalization, with_state)?),
                     )
                 }
                 DataConfig::Synthetic { image_size, .. } => (Some(image_size), None),
@@ -148,14 +182,19 @@ impl ServedPolicy {
             };
             (policy, info)
         };
+        let model = match &policy {
+            Policy::SgWam(policy) => policy.config.clone(),
+            Policy::Baseline(_) => checkpoint_config(&read_checkpoint(dir)?)?.model,
+        };
         let tokenizer_file = dir.join("tokenizer.json");
-        let tokenizer = match &policy.config.backbone.pretrained {
+        let tokenizer = match &model.backbone.pretrained {
             _ if tokenizer_file.exists() => QwenTokenizer::from_file(&tokenizer_file)?,
             Some(pretrained) => QwenTokenizer::from_file(&pretrained.join("tokenizer.json"))?,
             None => QwenTokenizer::byte_level(),
         };
         Ok(Self {
             policy,
+            model,
             info,
             tokenizer,
             image_config: ImageProcessorConfig::default(),
@@ -166,26 +205,43 @@ impl ServedPolicy {
     /// Applies a `--noise-scale` flag: the scale of the noise every chunk is integrated from
     /// (`None` keeps the checkpoint's `model.action_expert.inference_noise_scale`).
     pub fn set_noise_scale_flag(&mut self, scale: Option<f64>) -> anyhow::Result<()> {
-        if let Some(scale) = scale {
-            self.policy
+        let Some(scale) = scale else { return Ok(()) };
+        match &mut self.policy {
+            Policy::SgWam(policy) => policy
                 .set_inference_noise_scale(scale)
-                .map_err(|err| anyhow::anyhow!("--noise-scale: {err}"))?;
+                .map_err(|err| anyhow::anyhow!("--noise-scale: {err}"))?,
+            Policy::Baseline(_) => anyhow::bail!(
+                "--noise-scale: the {} baseline regresses its chunk; there is no noise to scale",
+                self.model.kind.name()
+            ),
         }
+        self.model.action_expert.inference_noise_scale = scale;
         Ok(())
     }
 
     pub fn horizon(&self) -> usize {
-        self.policy.config.action_expert.horizon as usize
+        self.model.action_expert.horizon as usize
     }
 
     /// Values per action.
     pub fn action_dim(&self) -> usize {
-        self.policy.config.action_expert.action_dim as usize
+        self.model.action_expert.action_dim as usize
     }
 
-    /// Flow-matching integration steps per prediction.
+    /// Flow-matching integration steps per prediction (1 for a baseline: one forward pass).
     pub fn integration_steps(&self) -> usize {
-        self.policy.config.action_expert.inference_steps as usize
+        match self.policy {
+            Policy::SgWam(_) => self.model.action_expert.inference_steps as usize,
+            Policy::Baseline(_) => 1,
+        }
+    }
+
+    /// The device the policy computes on.
+    pub fn device(&self) -> Device {
+        match &self.policy {
+            Policy::SgWam(policy) => policy.vs.device(),
+            Policy::Baseline(policy) => policy.vs.device(),
+        }
     }
 
     /// One action chunk `[H][action_dim]` per input, in one forward pass, in the dataset's
@@ -199,6 +255,34 @@ impl ServedPolicy {
                     .with_context(|| format!("request {i}"))
             })
             .collect::<anyhow::Result<_>>()?;
+        let chunk = match &self.policy {
+            Policy::SgWam(policy) => self.sgwam_chunks(policy, &views, inputs)?,
+            Policy::Baseline(policy) => self.baseline_chunks(policy, &views, inputs)?,
+        };
+        let values = Vec::<f32>::try_from(
+            chunk
+                .to_kind(Kind::Float)
+                .to_device(Device::Cpu)
+                .flatten(0, -1),
+        )?;
+        let (horizon, dim) = (self.horizon(), self.action_dim());
+        Ok(values
+            .chunks(horizon * dim)
+            .map(|chunk| {
+                chunk
+                    .chunks(dim)
+                    .map(|action| self.denormalize(action))
+                    .collect()
+            })
+            .collect())
+    }
+
+    fn sgwam_chunks(
+        &self,
+        policy: &SgWamPolicy,
+        views: &[Vec<RgbImage>],
+        inputs: &[PolicyInput],
+    ) -> anyhow::Result<tch::Tensor> {
         let prompts: Vec<PromptSample> = views
             .iter()
             .zip(inputs)
@@ -213,22 +297,29 @@ impl ServedPolicy {
             &self.image_config,
             PaddingSide::Left,
         )?;
-        let chunk = self
-            .policy
-            .predict_actions(&batch)?
-            .to_kind(Kind::Float)
-            .to_device(Device::Cpu);
-        let values = Vec::<f32>::try_from(chunk.flatten(0, -1))?;
-        let (horizon, dim) = (self.horizon(), self.action_dim());
-        Ok(values
-            .chunks(horizon * dim)
-            .map(|chunk| {
-                chunk
-                    .chunks(dim)
-                    .map(|action| self.denormalize(action))
-                    .collect()
+        Ok(policy.predict_actions(&batch)?)
+    }
+
+    fn baseline_chunks(
+        &self,
+        policy: &BaselinePolicy,
+        views: &[Vec<RgbImage>],
+        inputs: &[PolicyInput],
+    ) -> anyhow::Result<tch::Tensor> {
+        let states: Vec<Vec<f32>> = inputs
+            .iter()
+            .map(|input| match &self.info.normalizer {
+                Some(normalizer) => normalizer.normalize_state(&input.state),
+                None => input.state.clone(),
             })
-            .collect())
+            .collect();
+        let states: Vec<&[f32]> = states.iter().map(Vec::as_slice).collect();
+        let pairs: Vec<[&RgbImage; 2]> = views.iter().map(|v| [&v[0], &v[1]]).collect();
+        let instructions: Vec<&str> = inputs.iter().map(|i| i.instruction.as_str()).collect();
+        let built = BaselineBatchBuilder::new(&self.model)
+            .inputs(&states, &pairs, &instructions)?
+            .to_device(policy.vs.device());
+        Ok(tch::no_grad(|| policy.forward(&built, false))?)
     }
 
     fn prepare_views(&self, input: &PolicyInput) -> anyhow::Result<Vec<RgbImage>> {
@@ -271,10 +362,20 @@ impl ServedPolicy {
     }
 }
 
-/// The action normaliser training used on the store at `url`.
-fn store_normalizer(url: &str, mode: sgwam_dataset::Normalization) -> anyhow::Result<Normalizer> {
+/// The action normaliser training used on the store at `url`, normalising states too when
+/// the policy reads them.
+fn store_normalizer(
+    url: &str,
+    mode: sgwam_dataset::Normalization,
+    with_state: bool,
+) -> anyhow::Result<Normalizer> {
     let reader = StoreReader::open(url).map_err(|err| {
         anyhow::anyhow!("opening the store {url} for its action statistics: {err}")
     })?;
-    Ok(Normalizer::new(mode, &reader.manifest().action_stats, None))
+    let manifest = reader.manifest();
+    Ok(Normalizer::new(
+        mode,
+        &manifest.action_stats,
+        with_state.then_some(&manifest.state_stats),
+    ))
 }

@@ -78,7 +78,6 @@ fn initial_parameters(config: &Path) -> Vec<(String, Tensor)> {
     let trainer = sgwam_trainer::train::Trainer::new(config, tch::Device::Cpu).unwrap();
     let mut named: Vec<(String, Tensor)> = trainer
         .policy
-        .vs
         .variables()
         .into_iter()
         .map(|(n, t)| (n, t.copy()))

@@ -59,9 +59,9 @@ fn trains_from_a_synthetic_store_and_resumes_its_cursor_exactly() {
     resumed
         .run(&mut MemorySink::default(), None, &mut NoHooks)
         .unwrap();
-    for (name, tensor) in straight.policy.vs.variables() {
+    for (name, tensor) in straight.policy.variables() {
         assert!(
-            tensor.equal(&resumed.policy.vs.variables()[&name]),
+            tensor.equal(&resumed.policy.variables()[&name]),
             "{name} differs after resume"
         );
     }

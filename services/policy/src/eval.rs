@@ -11,7 +11,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::Serialize;
 use sgwam_dataset::rng::{Rng, derive_seed};
-use sgwam_dataset::sim::{Observation, SimConfig, Suite, TASKS_PER_SUITE, TabletopSim};
+use sgwam_dataset::sim::{
+    Observation, ScriptedExpert, SimConfig, Suite, TASKS_PER_SUITE, TabletopSim,
+};
 use sgwam_dataset::{ImageSize, RgbImage};
 use sgwam_trainer::serving::PolicyInput;
 
@@ -226,9 +228,35 @@ fn rate_table(rates: &RateRows) -> String {
     out
 }
 
+/// Who acts in the evaluated episodes.
+pub enum Actor<'a> {
+    /// A policy answering observations with chunks, `replan_steps` actions of each executed.
+    Policy(&'a mut dyn ChunkPolicy),
+    /// The scripted expert that wrote the demonstrations, acting on the simulator's state at
+    /// every step: the ceiling a learned policy is read against, in the same episodes.
+    ScriptedExpert,
+}
+
 /// Runs every configured episode against `policy`; `progress` is told after each task.
 pub fn evaluate(
     policy: &mut dyn ChunkPolicy,
+    config: &EvalConfig,
+    progress: impl FnMut(&str),
+) -> anyhow::Result<EvalReport> {
+    evaluate_actor(Actor::Policy(policy), config, progress)
+}
+
+/// [`evaluate`] with the scripted expert acting: the same layouts, step limit, success and
+/// grasp criteria.
+pub fn evaluate_expert(
+    config: &EvalConfig,
+    progress: impl FnMut(&str),
+) -> anyhow::Result<EvalReport> {
+    evaluate_actor(Actor::ScriptedExpert, config, progress)
+}
+
+fn evaluate_actor(
+    mut actor: Actor<'_>,
     config: &EvalConfig,
     mut progress: impl FnMut(&str),
 ) -> anyhow::Result<EvalReport> {
@@ -238,7 +266,7 @@ pub fn evaluate(
     for perturbation in conditions {
         for &suite in &config.suites {
             for task_id in 0..config.tasks_per_suite.min(TASKS_PER_SUITE) {
-                let results = run_task(policy, config, suite, task_id, perturbation)
+                let results = run_task(&mut actor, config, suite, task_id, perturbation)
                     .with_context(|| format!("{} task {task_id}", suite.name()))?;
                 episodes.extend(results);
                 progress(&format!(
@@ -254,7 +282,7 @@ pub fn evaluate(
 
 /// The episodes of one task, in lockstep.
 fn run_task(
-    policy: &mut dyn ChunkPolicy,
+    actor: &mut Actor<'_>,
     config: &EvalConfig,
     suite: Suite,
     task_id: u32,
@@ -271,6 +299,10 @@ fn run_task(
             Episode::new(sim_config, suite, task_id, seed, perturbation)
         })
         .collect();
+    let mut experts: Vec<ScriptedExpert> = envs
+        .iter()
+        .map(|e| ScriptedExpert::new(derive_seed(&[e.seed, 0xE4E4])))
+        .collect();
     let mut strip = config.strips.as_ref().map(|_| Vec::new());
     let mut queries = 0usize;
     while envs.iter().any(|e| e.outcome.is_none()) {
@@ -286,6 +318,21 @@ fn run_task(
             strip.push(inputs[0].images[0].clone());
         }
         queries += 1;
+        let policy = match actor {
+            Actor::Policy(policy) => policy,
+            Actor::ScriptedExpert => {
+                for &i in &active {
+                    for _ in 0..config.replan_steps {
+                        let action = experts[i].act(&envs[i].sim);
+                        envs[i].step(&action);
+                        if envs[i].outcome.is_some() {
+                            break;
+                        }
+                    }
+                }
+                continue;
+            }
+        };
         let chunks = policy.chunks(&inputs)?;
         anyhow::ensure!(
             chunks.len() == inputs.len(),
@@ -385,9 +432,12 @@ impl Episode {
         if let Some(p) = self.perturbation {
             p.apply_to_views(&mut main, &mut wrist, self.seed, &mut self.rng);
         }
+        let mut state = self.observation.state.clone();
+        state.extend(self.sim.privileged_state());
         PolicyInput {
             images: vec![main, wrist],
             instruction: self.instruction.clone(),
+            state,
         }
     }
 
@@ -552,6 +602,53 @@ mod tests {
                 .filter(|e| e.success)
                 .all(|e| e.steps < 400)
         );
+    }
+
+    #[test]
+    fn the_scripted_expert_acts_in_the_same_episodes_and_is_scored_as_competent() {
+        let config = EvalConfig {
+            suites: vec![Suite::Object, Suite::Goal],
+            tasks_per_suite: 3,
+            episodes_per_task: 2,
+            image_size: 16,
+            ..EvalConfig::default()
+        };
+        let report = evaluate_expert(&config, |_| {}).unwrap();
+        assert_eq!(report.episodes.len(), 12);
+        let all = &report.rates.iter().find(|(_, s, _)| s == "all").unwrap().2;
+        assert!(all.rate >= 0.8, "the expert scored {all:?}");
+        // Its episodes are the evaluator's: a still policy in the same config fails them all
+        // at the step limit, the expert finishes most well before it.
+        assert!(
+            report
+                .episodes
+                .iter()
+                .filter(|e| e.success)
+                .all(|e| e.steps < config.max_steps && e.grasped)
+        );
+    }
+
+    #[test]
+    fn policies_see_the_proprio_and_privileged_state() {
+        struct Records(Vec<usize>);
+        impl ChunkPolicy for Records {
+            fn chunks(&mut self, inputs: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
+                self.0.extend(inputs.iter().map(|i| i.state.len()));
+                Ok(inputs.iter().map(|_| vec![vec![0.0; 7]; 8]).collect())
+            }
+        }
+        let config = EvalConfig {
+            suites: vec![Suite::Spatial],
+            tasks_per_suite: 1,
+            episodes_per_task: 2,
+            max_steps: 10,
+            image_size: 16,
+            ..EvalConfig::default()
+        };
+        let mut policy = Records(Vec::new());
+        evaluate(&mut policy, &config, |_| {}).unwrap();
+        let expected = sgwam_dataset::sim::STATE_DIM + sgwam_dataset::sim::PRIVILEGED_STATE_DIM;
+        assert!(!policy.0.is_empty() && policy.0.iter().all(|&n| n == expected));
     }
 
     #[test]

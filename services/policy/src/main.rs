@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use sgwam_dataset::sim::Suite;
 use sgwam_policy::batcher::{self, BatchingConfig};
-use sgwam_policy::eval::{EvalConfig, evaluate};
+use sgwam_policy::eval::{EvalConfig, evaluate, evaluate_expert};
 use sgwam_policy::perturb::Perturbation;
 use sgwam_policy::service::{PolicyDescription, PolicyServiceImpl, serve};
 use sgwam_trainer::serving::ServedPolicy;
@@ -28,6 +28,8 @@ enum Command {
     Serve(ServeArgs),
     /// Closed-loop success rates on the synthetic LIBERO-shaped suites.
     Eval(EvalArgs),
+    /// The same evaluation with the simulator's scripted expert acting (the ceiling).
+    EvalExpert(EvalSettings),
 }
 
 #[derive(Debug, clap::Args)]
@@ -68,6 +70,16 @@ struct ServeArgs {
 struct EvalArgs {
     #[command(flatten)]
     policy: PolicyArgs,
+    #[command(flatten)]
+    settings: EvalSettings,
+    /// Evaluate the checkpoint's architecture with random weights instead (sanity floor).
+    #[arg(long)]
+    random_weights: bool,
+}
+
+/// What an evaluation runs, whoever acts.
+#[derive(Debug, clap::Args)]
+struct EvalSettings {
     /// Suites: spatial, object, goal, long (comma-separated).
     #[arg(
         long,
@@ -93,9 +105,6 @@ struct EvalArgs {
     /// Seed of the evaluation layouts.
     #[arg(long, default_value_t = 1_000_003)]
     layout_seed: u64,
-    /// Evaluate the checkpoint's architecture with random weights instead (sanity floor).
-    #[arg(long)]
-    random_weights: bool,
     /// Writes eval.json, eval.md and rollout strips (strips/*.png) here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -104,11 +113,14 @@ struct EvalArgs {
 /// `eval.json`: the report and the policy it measured.
 #[derive(serde::Serialize)]
 struct EvalOutput<'a> {
-    checkpoint: &'a std::path::Path,
+    /// The checkpoint evaluated; `None` for the scripted expert.
+    checkpoint: Option<&'a std::path::Path>,
+    /// `model.kind` of the policy (`scripted_expert` for the expert).
+    kind: &'a str,
     step: u64,
     random_weights: bool,
-    /// `model.action_expert.inference_noise_scale` of the evaluated policy.
-    noise_scale: f64,
+    /// `model.action_expert.inference_noise_scale` of the evaluated policy (SG-WAM only).
+    noise_scale: Option<f64>,
     #[serde(flatten)]
     report: &'a sgwam_policy::eval::EvalReport,
 }
@@ -123,6 +135,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Serve(args) => run_serve(args),
         Command::Eval(args) => run_eval(args),
+        Command::EvalExpert(settings) => run_eval_expert(settings),
     }
 }
 
@@ -147,7 +160,7 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
         horizon: policy.horizon() as u32,
         action_dim: policy.action_dim() as u32,
         integration_steps: policy.integration_steps() as u32,
-        device: format!("{:?}", policy.policy.dynamics_tokens.device()),
+        device: format!("{:?}", policy.device()),
     };
     let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async move {
@@ -175,49 +188,61 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
     })
 }
 
-fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
-    let suites = args
-        .suite
-        .iter()
-        .map(|s| {
-            s.parse::<Suite>()
-                .map_err(|e| anyhow::anyhow!("--suite: {e}"))
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let perturbations = match args.perturbations.as_slice() {
-        [one] if one == "none" => Vec::new(),
-        [one] if one == "all" => Perturbation::ALL.to_vec(),
-        names => names
+impl EvalSettings {
+    /// The evaluator's config; errors name the flag.
+    fn config(&self) -> anyhow::Result<EvalConfig> {
+        let suites = self
+            .suite
             .iter()
-            .map(|n| Perturbation::parse(n).context("--perturbations"))
-            .collect::<anyhow::Result<Vec<_>>>()?,
-    };
-    anyhow::ensure!(args.replan_steps > 0, "--replan-steps must be at least 1");
-    anyhow::ensure!(
-        args.episodes_per_task > 0,
-        "--episodes-per-task must be at least 1"
-    );
-    let mut policy = load(&args.policy, args.random_weights)?;
-    let config = EvalConfig {
-        suites,
-        perturbations,
-        tasks_per_suite: args.tasks_per_suite,
-        episodes_per_task: args.episodes_per_task,
-        replan_steps: args.replan_steps,
-        max_steps: args.max_steps,
-        image_size: args.image_size,
-        seed: args.layout_seed,
-        strips: args.out.as_ref().map(|d| d.join("strips")),
-    };
+            .map(|s| {
+                s.parse::<Suite>()
+                    .map_err(|e| anyhow::anyhow!("--suite: {e}"))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let perturbations = match self.perturbations.as_slice() {
+            [one] if one == "none" => Vec::new(),
+            [one] if one == "all" => Perturbation::ALL.to_vec(),
+            names => names
+                .iter()
+                .map(|n| Perturbation::parse(n).context("--perturbations"))
+                .collect::<anyhow::Result<Vec<_>>>()?,
+        };
+        anyhow::ensure!(self.replan_steps > 0, "--replan-steps must be at least 1");
+        anyhow::ensure!(
+            self.episodes_per_task > 0,
+            "--episodes-per-task must be at least 1"
+        );
+        Ok(EvalConfig {
+            suites,
+            perturbations,
+            tasks_per_suite: self.tasks_per_suite,
+            episodes_per_task: self.episodes_per_task,
+            replan_steps: self.replan_steps,
+            max_steps: self.max_steps,
+            image_size: self.image_size,
+            seed: self.layout_seed,
+            strips: self.out.as_ref().map(|d| d.join("strips")),
+        })
+    }
+}
+
+/// A progress bar over the evaluation's tasks.
+fn task_bar(config: &EvalConfig) -> ProgressBar {
     let tasks = (1 + config.perturbations.len())
         * config.suites.len()
         * config
             .tasks_per_suite
             .min(sgwam_dataset::sim::TASKS_PER_SUITE) as usize;
-    let bar = ProgressBar::new(tasks as u64).with_style(
+    ProgressBar::new(tasks as u64).with_style(
         ProgressStyle::with_template("{bar:30} {pos}/{len} tasks {msg} [{elapsed_precise}]")
             .expect("a valid template"),
-    );
+    )
+}
+
+fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
+    let config = args.settings.config()?;
+    let mut policy = load(&args.policy, args.random_weights)?;
+    let bar = task_bar(&config);
     let report = evaluate(&mut policy, &config, |done| {
         bar.set_message(done.to_string());
         bar.inc(1);
@@ -228,32 +253,70 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     } else {
         "trained weights"
     };
+    let kind = policy.model.kind;
+    let noise_scale = policy
+        .policy
+        .sgwam()
+        .map(|_| policy.model.action_expert.inference_noise_scale);
+    let sampling = noise_scale.map_or(String::new(), |s| format!(", noise scale {s}"));
+    let heading = format!(
+        "{} ({}, step {}, {weights}{sampling}), {} episodes per task:",
+        args.policy.checkpoint.display(),
+        kind.name(),
+        policy.info.step,
+        config.episodes_per_task
+    );
+    let output = EvalOutput {
+        checkpoint: Some(&args.policy.checkpoint),
+        kind: kind.name(),
+        step: policy.info.step,
+        random_weights: args.random_weights,
+        noise_scale,
+        report: &report,
+    };
+    write_report(&heading, &output, args.settings.out.as_deref())
+}
+
+fn run_eval_expert(settings: EvalSettings) -> anyhow::Result<()> {
+    let config = settings.config()?;
+    let bar = task_bar(&config);
+    let report = evaluate_expert(&config, |done| {
+        bar.set_message(done.to_string());
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    let heading = format!(
+        "the scripted expert, {} episodes per task:",
+        config.episodes_per_task
+    );
+    let output = EvalOutput {
+        checkpoint: None,
+        kind: "scripted_expert",
+        step: 0,
+        random_weights: false,
+        noise_scale: None,
+        report: &report,
+    };
+    write_report(&heading, &output, settings.out.as_deref())
+}
+
+/// Prints the rate tables under `heading` and writes eval.json and eval.md to `out`.
+fn write_report(
+    heading: &str,
+    output: &EvalOutput<'_>,
+    out: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    let report = output.report;
     let table = format!(
         "Success rate:\n\n{}\nGrasped a goal object (the first sub-task):\n\n{}",
         report.table(),
         report.grasp_table()
     );
-    let noise_scale = policy.policy.config.action_expert.inference_noise_scale;
-    println!(
-        "{} (step {}, {weights}, noise scale {noise_scale}), {} episodes per task:\n{table}",
-        args.policy.checkpoint.display(),
-        policy.info.step,
-        config.episodes_per_task
-    );
-    if let Some(dir) = &args.out {
+    println!("{heading}\n{table}");
+    if let Some(dir) = out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         // The report, with what was evaluated: which weights and how chunks were drawn.
-        let output = EvalOutput {
-            checkpoint: &args.policy.checkpoint,
-            step: policy.info.step,
-            random_weights: args.random_weights,
-            noise_scale,
-            report: &report,
-        };
-        std::fs::write(
-            dir.join("eval.json"),
-            serde_json::to_string_pretty(&output)?,
-        )?;
+        std::fs::write(dir.join("eval.json"), serde_json::to_string_pretty(output)?)?;
         std::fs::write(dir.join("eval.md"), &table)?;
     }
     Ok(())

@@ -56,9 +56,15 @@ pub fn policy_input(request: InferRequest) -> Result<PolicyInput, Status> {
         .enumerate()
         .map(|(i, image)| rgb(i, image))
         .collect::<Result<Vec<_>, _>>()?;
+    if let Some(i) = request.state.iter().position(|v| !v.is_finite()) {
+        return Err(Status::invalid_argument(format!(
+            "state[{i}]: must be a finite number"
+        )));
+    }
     Ok(PolicyInput {
         images,
         instruction: request.instruction,
+        state: request.state,
     })
 }
 

@@ -63,6 +63,7 @@ fn local_input(images: &[RgbImage], instruction: &str) -> PolicyInput {
             })
             .collect(),
         instruction: instruction.to_string(),
+        state: Vec::new(),
     }
 }
 

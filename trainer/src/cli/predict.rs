@@ -56,6 +56,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
         .predict(&[PolicyInput {
             images,
             instruction: args.text.clone(),
+            state: Vec::new(),
         }])?
         .remove(0);
     let units = if served.info.normalizer.is_some() {

@@ -26,6 +26,10 @@ pub struct TrainArgs {
     /// Override train.total_steps.
     #[arg(long)]
     steps: Option<u64>,
+    /// Override any config value by its dotted path, e.g. `--set optim.warmup_steps=10`
+    /// (repeatable; values are YAML).
+    #[arg(long = "set", value_name = "PATH=VALUE", value_parser = parse_override)]
+    overrides: Vec<(String, String)>,
     /// Continue from the latest valid checkpoint in the run directory, if there is one.
     #[arg(long)]
     resume: bool,
@@ -47,6 +51,16 @@ pub struct TrainArgs {
     collective_timeout: u64,
 }
 
+/// `PATH=VALUE` of `--set`.
+fn parse_override(text: &str) -> Result<(String, String), String> {
+    match text.split_once('=') {
+        Some((path, value)) if !path.is_empty() => Ok((path.to_string(), value.to_string())),
+        _ => Err(format!(
+            "{text:?} is not PATH=VALUE (e.g. optim.warmup_steps=10)"
+        )),
+    }
+}
+
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let mut config = match &args.config {
         Some(path) => TrainConfig::from_file(path)?,
@@ -55,7 +69,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if let Some(steps) = args.steps {
         config.train.total_steps = steps;
     }
-    config.validate()?;
+    let config = config.with_overrides(&args.overrides)?;
     let device = parse_device(&args.device)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
@@ -78,19 +92,25 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     let parameters: i64 = trainer
         .policy
-        .vs
         .variables()
         .values()
         .map(|t| t.numel() as i64)
         .sum();
+    let what = if config.model.kind.is_baseline() {
+        format!("the {} baseline", config.model.kind.name())
+    } else {
+        format!(
+            "SG-WAM ({} backbone{})",
+            config.model.backbone.preset,
+            if config.model.backbone.pretrained.is_none() {
+                ", random init"
+            } else {
+                ""
+            }
+        )
+    };
     println!(
-        "training SG-WAM ({} backbone{}, {parameters} parameters) on {device:?} for {} steps",
-        config.model.backbone.preset,
-        if config.model.backbone.pretrained.is_none() {
-            ", random init"
-        } else {
-            ""
-        },
+        "training {what} ({parameters} parameters) on {device:?} for {} steps",
         config.train.total_steps
     );
     let bar = ProgressBar::new(config.train.total_steps).with_position(trainer.step());
@@ -113,10 +133,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     bar.finish();
     println!("metrics: {}", metrics_file.display());
     if let Some(latest) = latest_valid(&checkpoints)? {
-        println!(
-            "checkpoint (online + EMA + optimizer): {}",
-            latest.dir.display()
-        );
+        let parts = if config.model.kind.is_baseline() {
+            "parameters + optimizer"
+        } else {
+            "online + EMA + optimizer"
+        };
+        println!("checkpoint ({parts}): {}", latest.dir.display());
     }
     Ok(())
 }

@@ -27,6 +27,9 @@ pub struct TrainingSample {
     pub intervening_actions: Vec<Vec<f32>>,
     /// `[N_v^m × D_g]` row-major teacher features of the main view, if a teacher is used.
     pub teacher_features: Option<Vec<f32>>,
+    /// The store's state at t (normalised when a policy reads it; empty for the generated
+    /// source). SG-WAM does not read it; the state baseline does.
+    pub state: Vec<f32>,
     /// Seed of this sample's flow-matching draws: a function of the run and the sample's place
     /// in the data stream, never of the rank, so data parallelism does not change the noise.
     pub noise_seed: u64,

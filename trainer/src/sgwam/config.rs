@@ -5,6 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::baselines::{BaselineConfig, PolicyKind};
 use crate::error::ModelError;
 use crate::qwen3_5::Qwen3_5Config;
 
@@ -12,6 +13,10 @@ use crate::qwen3_5::Qwen3_5Config;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SgWamConfig {
+    /// What to train: `sgwam` (this model, the default) or one of the positive-control
+    /// baselines (`state_mlp`, `pixel_resnet`; [`crate::baselines`]), which read only
+    /// `baseline` and the action expert's `horizon` and `action_dim`.
+    pub kind: PolicyKind,
     pub backbone: BackboneConfig,
     /// N_q learnable dynamics tokens appended after image and language tokens (paper: 8;
     /// the token-count ablation uses 1, 4, 8, 16).
@@ -19,16 +24,19 @@ pub struct SgWamConfig {
     pub geometry: GeometryConfig,
     pub world_model: WorldModelConfig,
     pub action_expert: ActionExpertConfig,
+    pub baseline: BaselineConfig,
 }
 
 impl Default for SgWamConfig {
     fn default() -> Self {
         Self {
+            kind: PolicyKind::Sgwam,
             backbone: BackboneConfig::default(),
             n_dynamics_tokens: 8,
             geometry: GeometryConfig::default(),
             world_model: WorldModelConfig::default(),
             action_expert: ActionExpertConfig::default(),
+            baseline: BaselineConfig::default(),
         }
     }
 }
@@ -216,6 +224,9 @@ impl SgWamConfig {
     /// Checks values that types cannot; errors name the key.
     pub fn validate(&self) -> Result<(), ModelError> {
         let invalid = ModelError::invalid_config;
+        if self.kind.is_baseline() {
+            self.baseline.validate()?;
+        }
         if self.n_dynamics_tokens < 1 {
             return Err(invalid(
                 "model.n_dynamics_tokens",

@@ -243,6 +243,41 @@ impl TrainConfig {
         Ok(config)
     }
 
+    /// This config with `path = value` overrides laid over it (`train.batch_size=32`,
+    /// `model.kind=pixel_resnet`; each value parsed as YAML), checked as a whole. Errors
+    /// name the path.
+    pub fn with_overrides(&self, overrides: &[(String, String)]) -> Result<Self, ModelError> {
+        let mut tree = serde_json::to_value(self).expect("a config serializes");
+        for (path, text) in overrides {
+            let value: serde_json::Value = serde_yaml::from_str(text)
+                .map_err(|err| ModelError::invalid_config(path, err.to_string()))?;
+            let mut node = &mut tree;
+            let segments: Vec<&str> = path.split('.').collect();
+            for segment in &segments[..segments.len() - 1] {
+                node = node
+                    .as_object_mut()
+                    .ok_or_else(|| {
+                        ModelError::invalid_config(path, "goes through a value that is not a table")
+                    })?
+                    .entry(segment.to_string())
+                    .or_insert_with(|| serde_json::Value::Object(Default::default()));
+            }
+            node.as_object_mut()
+                .ok_or_else(|| {
+                    ModelError::invalid_config(path, "goes through a value that is not a table")
+                })?
+                .insert(segments[segments.len() - 1].to_string(), value);
+        }
+        let config: Self =
+            serde_path_to_error::deserialize(tree).map_err(|err| ModelError::Config {
+                file: None,
+                key: err.path().to_string(),
+                message: err.into_inner().to_string(),
+            })?;
+        config.validate()?;
+        Ok(config)
+    }
+
     pub fn validate(&self) -> Result<(), ModelError> {
         self.model.validate()?;
         let invalid = ModelError::invalid_config;
@@ -284,6 +319,7 @@ impl TrainConfig {
             ..
         } = &self.data
             && self.model.geometry.enabled
+            && !self.model.kind.is_baseline()
         {
             return Err(invalid(
                 "data.teacher_cache",
@@ -291,6 +327,25 @@ impl TrainConfig {
                  cache: build it with `sgwam-dataset teacher-cache --store URL --teacher DIR` \
                  and set data.teacher_cache to the URL it prints (or set \
                  model.geometry.enabled: false)"
+                    .into(),
+            ));
+        }
+        if self.model.kind.is_baseline() && self.train.precision == Precision::Bf16 {
+            return Err(invalid(
+                "train.precision",
+                format!(
+                    "bf16 is SG-WAM's mixed precision; the {} baseline trains in fp32",
+                    self.model.kind.name()
+                ),
+            ));
+        }
+        if self.model.kind.reads_state(&self.model.baseline)
+            && matches!(self.data, DataConfig::Synthetic { .. })
+        {
+            return Err(invalid(
+                "data.kind",
+                "this baseline reads the store's state vector; the generated source has none \
+                 (train it on a `sgwam-dataset synth` store)"
                     .into(),
             ));
         }
@@ -316,6 +371,35 @@ mod tests {
         assert_eq!(config.model.world_model.lambda, 0.1);
         assert_eq!(config.train.batch_size, 2);
         assert_eq!(config.optim.lr_action_expert, 1e-4);
+    }
+
+    #[test]
+    fn dotted_overrides_set_one_value_and_bad_ones_are_named() {
+        let set = |pairs: &[(&str, &str)]| {
+            let pairs: Vec<(String, String)> = pairs
+                .iter()
+                .map(|(p, v)| (p.to_string(), v.to_string()))
+                .collect();
+            TrainConfig::demo().with_overrides(&pairs)
+        };
+        let config = set(&[("optim.warmup_steps", "5"), ("model.kind", "pixel_resnet")]).unwrap();
+        assert_eq!(config.optim.warmup_steps, 5);
+        assert_eq!(config.model.kind, crate::baselines::PolicyKind::PixelResnet);
+        assert_eq!(
+            config.train.total_steps,
+            TrainConfig::demo().train.total_steps
+        );
+        let err = set(&[("optim.warmup_step", "5")]).unwrap_err().to_string();
+        assert!(err.contains("warmup_step"), "{err}");
+        let err = set(&[("train.batch_size", "many")])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("train.batch_size"), "{err}");
+        // The whole result is checked: warm-up longer than the run.
+        let err = set(&[("optim.warmup_steps", "5000")])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("optim.warmup_steps"), "{err}");
     }
 
     #[test]

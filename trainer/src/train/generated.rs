@@ -116,6 +116,7 @@ impl GeneratedSource {
             action_mask,
             intervening_actions,
             teacher_features,
+            state: Vec::new(),
             noise_seed: SplitMix::new(
                 self.seed ^ 0x5EED ^ index.wrapping_mul(0xD6E8_FEB8_6659_FD93),
             )

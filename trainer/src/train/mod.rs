@@ -6,6 +6,7 @@ pub mod flops;
 pub mod generated;
 pub mod grad_sync;
 pub mod metrics;
+pub mod model;
 pub mod phases;
 pub mod prefetch;
 pub mod probe;

@@ -15,9 +15,8 @@ use std::thread::JoinHandle;
 use anyhow::Context;
 use tch::Device;
 
+use super::model::{ModelBatch, ModelBatchBuilder};
 use super::trainer::SampleSource;
-use crate::sgwam::batch::BatchBuilder;
-use crate::sgwam::policy::TrainingBatch;
 
 /// A source that can move to the prefetch thread.
 pub type SendSource = Box<dyn SampleSource + Send>;
@@ -25,7 +24,7 @@ pub type SendSource = Box<dyn SampleSource + Send>;
 /// A batch on its way to the device.
 pub struct PreparedBatch {
     /// On the CPU, pinned when the training device is a GPU.
-    pub batch: TrainingBatch,
+    pub batch: ModelBatch,
     pub samples: usize,
     /// The source's cursor after this batch.
     pub cursor: serde_json::Value,
@@ -44,7 +43,7 @@ enum Worker {
 
 pub struct DataPipeline {
     worker: Worker,
-    builder: Arc<BatchBuilder>,
+    builder: Arc<ModelBatchBuilder>,
     batch_size: usize,
     depth: usize,
     device: Device,
@@ -55,7 +54,7 @@ pub struct DataPipeline {
 impl DataPipeline {
     pub fn new(
         source: SendSource,
-        builder: BatchBuilder,
+        builder: ModelBatchBuilder,
         batch_size: usize,
         depth: usize,
         device: Device,
@@ -71,7 +70,7 @@ impl DataPipeline {
     }
 
     /// The next batch, on the training device, and how many samples it holds.
-    pub fn next_batch(&mut self) -> anyhow::Result<(TrainingBatch, usize)> {
+    pub fn next_batch(&mut self) -> anyhow::Result<(ModelBatch, usize)> {
         let prepared = match &mut self.worker {
             Worker::Idle(source) if self.depth == 0 => {
                 prepare(source.as_mut(), &self.builder, self.batch_size, self.device)?
@@ -156,7 +155,7 @@ impl Drop for DataPipeline {
 /// fails (the error goes to the training thread, which ends the run with it).
 fn read_ahead(
     mut source: SendSource,
-    builder: &BatchBuilder,
+    builder: &ModelBatchBuilder,
     batch_size: usize,
     device: Device,
     sender: &SyncSender<anyhow::Result<PreparedBatch>>,
@@ -172,7 +171,7 @@ fn read_ahead(
 
 fn prepare(
     source: &mut dyn SampleSource,
-    builder: &BatchBuilder,
+    builder: &ModelBatchBuilder,
     batch_size: usize,
     device: Device,
 ) -> anyhow::Result<PreparedBatch> {
@@ -194,7 +193,8 @@ fn prepare(
 mod tests {
     use super::*;
     use crate::preprocess::{ImageProcessorConfig, QwenTokenizer};
-    use crate::sgwam::batch::TrainingSample;
+    use crate::sgwam::TrainingBatch;
+    use crate::sgwam::batch::{BatchBuilder, TrainingSample};
     use crate::train::generated::{GeneratedSource, GeneratedSourceConfig};
 
     fn source() -> GeneratedSource {
@@ -218,11 +218,24 @@ mod tests {
             image_token_id: crate::preprocess::byte_tokenizer::IMAGE_PAD_ID,
             teacher_dim: 16,
         };
-        DataPipeline::new(source, builder, 3, depth, Device::Cpu)
+        DataPipeline::new(
+            source,
+            ModelBatchBuilder::SgWam(builder),
+            3,
+            depth,
+            Device::Cpu,
+        )
     }
 
     /// What identifies a batch: its actions and its token ids.
-    fn fingerprint(batch: &TrainingBatch) -> (Vec<f32>, Vec<i64>) {
+    fn fingerprint(batch: &ModelBatch) -> (Vec<f32>, Vec<i64>) {
+        let ModelBatch::SgWam(batch) = batch else {
+            panic!("an SG-WAM pipeline hands out SG-WAM batches")
+        };
+        sgwam_fingerprint(batch)
+    }
+
+    fn sgwam_fingerprint(batch: &TrainingBatch) -> (Vec<f32>, Vec<i64>) {
         let actions = Vec::<f32>::try_from(batch.actions.flatten(0, -1)).unwrap();
         let ids = Vec::<i64>::try_from(batch.current.input_ids.flatten(0, -1)).unwrap();
         (actions, ids)

@@ -98,6 +98,7 @@ impl SampleSource for StoreSource {
                         &sample.intervening_mask,
                     ),
                     teacher_features: sample.teacher_features.map(|t| t.data),
+                    state: sample.state,
                     noise_seed: self.noise_seed(cursor, offset as u64),
                 }
             })

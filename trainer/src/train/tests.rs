@@ -49,12 +49,11 @@ fn scratch(name: &str) -> PathBuf {
 fn all_state(trainer: &Trainer) -> HashMap<String, Tensor> {
     let mut state: HashMap<String, Tensor> = trainer
         .policy
-        .vs
         .variables()
         .into_iter()
         .map(|(n, t)| (format!("online.{n}"), t))
         .collect();
-    for (name, t) in trainer.policy.ema.as_ref().unwrap().named_tensors() {
+    for (name, t) in trainer.policy.ema_tensors().unwrap() {
         state.insert(format!("ema.{name}"), t);
     }
     for (name, t) in trainer.optimizer.state_tensors() {
@@ -351,10 +350,10 @@ fn bf16_training_follows_fp32_and_resumes_exactly() {
         println!("L_{name}: fp32 {x:.6}, bf16 {y:.6}, relative difference {relative:.2e}");
         assert!(relative < 5e-2, "L_{name}: fp32 {x} vs bf16 {y}");
     }
-    for (name, tensor) in straight.policy.vs.variables() {
+    for (name, tensor) in straight.policy.variables() {
         assert_eq!(tensor.kind(), tch::Kind::BFloat16, "{name}");
     }
-    for (name, tensor) in straight.policy.ema.as_ref().unwrap().named_tensors() {
+    for (name, tensor) in straight.policy.ema_tensors().unwrap() {
         assert_eq!(tensor.kind(), tch::Kind::Float, "EMA master {name}");
     }
     straight.train_step().unwrap();
@@ -415,11 +414,12 @@ fn the_probe_scores_what_training_scores_and_each_swap_reaches_the_model() {
     let report = probe.run(2).unwrap();
     assert_eq!((report.batches, report.samples), (2, 8));
     // The recorded condition is the trained policy's own loss on those samples.
-    let batch = batch_builder(&config, &trainer.policy)
+    let policy = trainer.policy.expect_sgwam();
+    let batch = batch_builder(&config, policy)
         .unwrap()
         .build(&samples, Device::Cpu)
         .unwrap();
-    let losses = tch::no_grad(|| trainer.policy.losses(&batch)).unwrap();
+    let losses = tch::no_grad(|| policy.losses(&batch)).unwrap();
     let recorded = report.row(Swap::None);
     assert!((recorded.act.mean - losses.act.double_value(&[])).abs() < 1e-6);
     assert!(

@@ -17,16 +17,18 @@ use super::flops::BatchShape;
 use super::generated::{GeneratedSource, GeneratedSourceConfig};
 use super::grad_sync::{GradientSync, SingleProcess};
 use super::metrics::{MetricsSink, StepMetrics};
+use super::model::{ModelBatch, ModelBatchBuilder, Policy};
 use super::phases::PhaseTimer;
 use super::prefetch::DataPipeline;
 use super::store_source::StoreSource;
+use crate::baselines::{BaselineBatchBuilder, BaselinePolicy, PolicyKind};
 use crate::checkpoint::{Checkpoint, CheckpointWriter, apply_retention};
 use crate::optim::{AdamW, LrSchedule, ParamGroup, clip_grad_norm};
 use crate::preprocess::{ImageProcessorConfig, QwenTokenizer, smart_resize};
 use crate::qwen3_5::checkpointing::Recompute;
-use crate::sgwam::SgWamPolicy;
 use crate::sgwam::batch::{BatchBuilder, TrainingSample};
 use crate::sgwam::policy::{ACTION_EXPERT, DYNAMICS_TOKENS, VLM};
+use crate::sgwam::{Losses, SgWamPolicy};
 
 /// Checkpoint file names.
 pub const ONLINE_FILE: &str = "online.safetensors";
@@ -112,7 +114,7 @@ pub struct TrainerState {
 
 pub struct Trainer {
     pub config: TrainConfig,
-    pub policy: SgWamPolicy,
+    pub policy: Policy,
     pub optimizer: AdamW,
     schedule: LrSchedule,
     data: DataPipeline,
@@ -143,8 +145,11 @@ impl Trainer {
     ) -> anyhow::Result<Self> {
         config.validate()?;
         tch::manual_seed(config.train.seed);
-        let mut policy = SgWamPolicy::new(&config.model, device)?;
         let mut sync = sync;
+        if config.model.kind.is_baseline() {
+            return Self::baseline(config, device, source, sync);
+        }
+        let mut policy = SgWamPolicy::new(&config.model, device)?;
         // Every rank starts from rank 0's parameters (and its EMA copies), whatever the seed.
         let mut parameters = sorted(policy.vs.variables());
         if let Some(ema) = &policy.ema {
@@ -171,7 +176,57 @@ impl Trainer {
                     anyhow::anyhow!("the EMA pathway's {missing:?} have no fp32 master")
                 })?;
         }
-        let builder = batch_builder(&config, &policy)?;
+        let builder = ModelBatchBuilder::SgWam(batch_builder(&config, &policy)?);
+        Ok(Self::assemble(
+            config,
+            device,
+            Policy::SgWam(policy),
+            optimizer,
+            source,
+            builder,
+            sync,
+        ))
+    }
+
+    /// [`Self::with_parts`] for a baseline (`model.kind` other than `sgwam`): no EMA pathway,
+    /// fp32, every parameter at the action expert's learning rate.
+    fn baseline(
+        config: TrainConfig,
+        device: Device,
+        source: Box<dyn SampleSource>,
+        mut sync: Box<dyn GradientSync>,
+    ) -> anyhow::Result<Self> {
+        let policy = BaselinePolicy::new(&config.model, device)?;
+        let tensors: Vec<Tensor> = sorted(policy.variables())
+            .into_iter()
+            .map(|(_, t)| t)
+            .collect();
+        sync.broadcast_from_root(&tensors)?;
+        let optimizer = AdamW::new(
+            baseline_parameter_groups(&policy, &config),
+            config.optim.adamw.clone(),
+        )?;
+        let builder = ModelBatchBuilder::Baseline(BaselineBatchBuilder::new(&config.model));
+        Ok(Self::assemble(
+            config,
+            device,
+            Policy::Baseline(policy),
+            optimizer,
+            source,
+            builder,
+            sync,
+        ))
+    }
+
+    fn assemble(
+        config: TrainConfig,
+        device: Device,
+        policy: Policy,
+        optimizer: AdamW,
+        source: Box<dyn SampleSource>,
+        builder: ModelBatchBuilder,
+        sync: Box<dyn GradientSync>,
+    ) -> Self {
         let data = DataPipeline::new(
             source,
             builder,
@@ -179,7 +234,7 @@ impl Trainer {
             config.train.prefetch_batches,
             device,
         );
-        Ok(Self {
+        Self {
             schedule: config.schedule(),
             config,
             policy,
@@ -191,7 +246,7 @@ impl Trainer {
             last_metrics: None,
             phases: None,
             last_batch_shape: None,
-        })
+        }
     }
 
     /// Optimizer steps completed (skipped steps included).
@@ -214,32 +269,7 @@ impl Trainer {
         self.optimizer
             .set_lr_factor(self.schedule.lr_factor(self.step))?;
         self.optimizer.zero_grad();
-        self.last_batch_shape = Some(BatchShape {
-            batch: batch.actions.size()[0],
-            sequence: batch.current.input_ids.size()[1],
-            patches_per_image: batch
-                .current
-                .image_grid_thw
-                .first()
-                .map_or(0, |[t, h, w]| t * h * w),
-            images_per_sample: (batch.current.image_grid_thw.len() as i64)
-                / batch.actions.size()[0].max(1),
-        });
-        self.mark("data");
-
-        let targets = self.policy.ema_targets(&batch)?;
-        self.mark("ema_forward");
-        let mode = self.config.train.activation_checkpointing;
-        let mut recompute = Recompute::new();
-        let losses = self.policy.losses_checkpointed(
-            &batch,
-            targets.as_ref(),
-            mode,
-            Some(&mut recompute),
-        )?;
-        mark(&mut self.phases, "online_forward");
-        recompute.backward(&losses.total);
-        self.mark("backward");
+        let losses = self.forward_backward(&batch)?;
         let grads: Vec<Tensor> = self
             .optimizer
             .params()
@@ -271,7 +301,9 @@ impl Trainer {
         } else {
             self.optimizer.step()?;
             self.mark("optimizer");
-            self.policy.update_ema()?;
+            if let Policy::SgWam(policy) = &self.policy {
+                policy.update_ema()?;
+            }
         }
         self.mark("ema_update");
         self.step += 1;
@@ -293,6 +325,52 @@ impl Trainer {
         };
         self.last_metrics = Some(metrics.clone());
         Ok(metrics)
+    }
+
+    /// The losses of `batch` with their gradients accumulated: for SG-WAM the EMA target
+    /// pass, the online pass (checkpointed as configured) and its backward; for a baseline
+    /// its one forward and backward.
+    fn forward_backward(&mut self, batch: &ModelBatch) -> anyhow::Result<Losses> {
+        let (policy, batch) = match (&self.policy, batch) {
+            (Policy::SgWam(policy), ModelBatch::SgWam(batch)) => (policy, batch),
+            (Policy::Baseline(policy), ModelBatch::Baseline(batch)) => {
+                self.last_batch_shape = None;
+                mark(&mut self.phases, "data");
+                let act = policy.loss(batch)?;
+                mark(&mut self.phases, "online_forward");
+                act.backward();
+                mark(&mut self.phases, "backward");
+                return Ok(Losses {
+                    total: act.shallow_clone(),
+                    act,
+                    geo: None,
+                    pred: None,
+                });
+            }
+            _ => bail!("the data pipeline built a batch for another policy kind"),
+        };
+        self.last_batch_shape = Some(BatchShape {
+            batch: batch.actions.size()[0],
+            sequence: batch.current.input_ids.size()[1],
+            patches_per_image: batch
+                .current
+                .image_grid_thw
+                .first()
+                .map_or(0, |[t, h, w]| t * h * w),
+            images_per_sample: (batch.current.image_grid_thw.len() as i64)
+                / batch.actions.size()[0].max(1),
+        });
+        mark(&mut self.phases, "data");
+        let targets = policy.ema_targets(batch)?;
+        mark(&mut self.phases, "ema_forward");
+        let mode = self.config.train.activation_checkpointing;
+        let mut recompute = Recompute::new();
+        let losses =
+            policy.losses_checkpointed(batch, targets.as_ref(), mode, Some(&mut recompute))?;
+        mark(&mut self.phases, "online_forward");
+        recompute.backward(&losses.total);
+        mark(&mut self.phases, "backward");
+        Ok(losses)
     }
 
     fn mark(&mut self, phase: &'static str) {
@@ -341,9 +419,9 @@ impl Trainer {
     /// atomic checkpoint directory under `root`.
     pub fn save_checkpoint(&self, root: &Path) -> anyhow::Result<PathBuf> {
         let mut writer = CheckpointWriter::begin(root, self.step)?;
-        writer.tensors(ONLINE_FILE, &sorted(self.policy.vs.variables()))?;
-        if let Some(ema) = &self.policy.ema {
-            writer.tensors(EMA_FILE, &sorted(ema.named_tensors()))?;
+        writer.tensors(ONLINE_FILE, &sorted(self.policy.variables()))?;
+        if let Some(ema) = self.policy.ema_tensors() {
+            writer.tensors(EMA_FILE, &sorted(ema))?;
         }
         writer.tensors(OPTIMIZER_FILE, &self.optimizer.state_tensors())?;
         writer.json(STATE_FILE, &self.state())?;
@@ -377,7 +455,14 @@ impl Trainer {
         }
         let state: TrainerState = serde_json::from_value(checkpoint.json(STATE_FILE)?)
             .with_context(|| format!("{}: trainer_state.json", checkpoint.dir.display()))?;
-        load_policy_weights(&self.policy, checkpoint)?;
+        match &self.policy {
+            Policy::SgWam(policy) => load_policy_weights(policy, checkpoint)?,
+            Policy::Baseline(policy) => copy_into(
+                &policy.variables(),
+                &checkpoint.tensor_map(ONLINE_FILE)?,
+                ONLINE_FILE,
+            )?,
+        }
         self.optimizer.load_state(
             &checkpoint.tensor_map(OPTIMIZER_FILE)?,
             state.optimizer_steps,
@@ -429,6 +514,13 @@ pub fn checkpoint_architecture(
     device: Device,
 ) -> anyhow::Result<(SgWamPolicy, TrainConfig)> {
     let config = checkpoint_config(checkpoint)?;
+    if config.model.kind.is_baseline() {
+        bail!(
+            "{} holds a {} baseline, not an SG-WAM policy (serve or evaluate it instead)",
+            checkpoint.dir.display(),
+            config.model.kind.name()
+        );
+    }
     let backbone = config.model.backbone_config()?;
     let policy = SgWamPolicy::build(&config.model, backbone, device)?;
     Ok((policy, config))
@@ -470,7 +562,7 @@ pub fn default_source(
             teacher_sha256,
         } => {
             // Teacher features are read only when the geometry loss uses them.
-            let geometry = config.model.geometry.enabled;
+            let geometry = config.model.geometry.enabled && !config.model.kind.is_baseline();
             let loader = sgwam_dataset::LoaderConfig {
                 horizon: config.model.action_expert.horizon as usize,
                 delta: config.model.world_model.delta as usize,
@@ -484,6 +576,15 @@ pub fn default_source(
                 augmentation: augmentation.clone(),
                 teacher_cache: teacher_cache.clone().filter(|_| geometry),
                 teacher_sha256: teacher_sha256.clone().filter(|_| geometry),
+                // The state baseline reads states on the scale its actions have.
+                normalize_state: config.model.kind.reads_state(&config.model.baseline),
+                // Only SG-WAM's EMA target reads the future views, only camera policies
+                // the current ones.
+                views: match config.model.kind {
+                    PolicyKind::Sgwam => sgwam_dataset::LoaderViews::CurrentAndFuture,
+                    PolicyKind::PixelResnet => sgwam_dataset::LoaderViews::Current,
+                    PolicyKind::StateMlp => sgwam_dataset::LoaderViews::None,
+                },
                 ..Default::default()
             };
             let source = StoreSource::new(url, loader)?;
@@ -509,7 +610,7 @@ pub fn default_source(
                 horizon: config.model.action_expert.horizon as usize,
                 delta: config.model.world_model.delta as usize,
                 teacher_tokens: tokens,
-                teacher_dim: if config.model.geometry.enabled {
+                teacher_dim: if config.model.geometry.enabled && !config.model.kind.is_baseline() {
                     config.model.geometry.teacher_dim as usize
                 } else {
                     0
@@ -584,6 +685,32 @@ pub fn parameter_groups(policy: &SgWamPolicy, config: &TrainConfig) -> Vec<Param
                 _ => optim.lr_modules,
             },
             weight_decay: Some(if decayed { optim.weight_decay } else { 0.0 }),
+            params,
+        })
+        .collect()
+}
+
+/// A baseline's parameter groups: all of it learns at the action expert's rate (it is an
+/// action model end to end), matrices decayed, vectors not.
+pub fn baseline_parameter_groups(policy: &BaselinePolicy, config: &TrainConfig) -> Vec<ParamGroup> {
+    let (decayed, undecayed): (Vec<_>, Vec<_>) = sorted(policy.variables())
+        .into_iter()
+        .partition(|(_, t)| t.dim() >= 2);
+    [(decayed, true), (undecayed, false)]
+        .into_iter()
+        .filter(|(params, _)| !params.is_empty())
+        .map(|(params, decayed)| ParamGroup {
+            name: if decayed {
+                ACTION_EXPERT.to_string()
+            } else {
+                format!("{ACTION_EXPERT}_no_decay")
+            },
+            lr: config.optim.lr_action_expert,
+            weight_decay: Some(if decayed {
+                config.optim.weight_decay
+            } else {
+                0.0
+            }),
             params,
         })
         .collect()
