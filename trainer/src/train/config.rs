@@ -232,7 +232,15 @@ impl TrainConfig {
     }
 
     pub fn from_yaml_str(text: &str) -> Result<Self, ModelError> {
-        let deserializer = serde_yaml::Deserializer::from_str(text);
+        Self::checked(serde_yaml::Deserializer::from_str(text))
+    }
+
+    /// A config from any serde source, its errors named by path, then validated.
+    fn checked<'de, D>(deserializer: D) -> Result<Self, ModelError>
+    where
+        D: serde::Deserializer<'de>,
+        D::Error: std::fmt::Display,
+    {
         let config: Self =
             serde_path_to_error::deserialize(deserializer).map_err(|err| ModelError::Config {
                 file: None,
@@ -268,14 +276,7 @@ impl TrainConfig {
                 })?
                 .insert(segments[segments.len() - 1].to_string(), value);
         }
-        let config: Self =
-            serde_path_to_error::deserialize(tree).map_err(|err| ModelError::Config {
-                file: None,
-                key: err.path().to_string(),
-                message: err.into_inner().to_string(),
-            })?;
-        config.validate()?;
-        Ok(config)
+        Self::checked(tree)
     }
 
     pub fn validate(&self) -> Result<(), ModelError> {
