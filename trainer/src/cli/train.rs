@@ -62,14 +62,15 @@ fn parse_override(text: &str) -> Result<(String, String), String> {
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    let mut config = match &args.config {
-        Some(path) => TrainConfig::from_file(path)?,
-        None => TrainConfig::demo(),
-    };
+    // `--steps` is one more override, the last; the whole config is checked once after all.
+    let mut overrides = args.overrides.clone();
     if let Some(steps) = args.steps {
-        config.train.total_steps = steps;
+        overrides.push(("train.total_steps".into(), steps.to_string()));
     }
-    let config = config.with_overrides(&args.overrides)?;
+    let config = match &args.config {
+        Some(path) => TrainConfig::from_file_with_overrides(path, &overrides)?,
+        None => TrainConfig::demo().with_overrides(&overrides)?,
+    };
     let device = parse_device(&args.device)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;

@@ -256,27 +256,28 @@ impl TrainConfig {
     /// name the path.
     pub fn with_overrides(&self, overrides: &[(String, String)]) -> Result<Self, ModelError> {
         let mut tree = serde_json::to_value(self).expect("a config serializes");
-        for (path, text) in overrides {
-            let value: serde_json::Value = serde_yaml::from_str(text)
-                .map_err(|err| ModelError::invalid_config(path, err.to_string()))?;
-            let mut node = &mut tree;
-            let segments: Vec<&str> = path.split('.').collect();
-            for segment in &segments[..segments.len() - 1] {
-                node = node
-                    .as_object_mut()
-                    .ok_or_else(|| {
-                        ModelError::invalid_config(path, "goes through a value that is not a table")
-                    })?
-                    .entry(segment.to_string())
-                    .or_insert_with(|| serde_json::Value::Object(Default::default()));
-            }
-            node.as_object_mut()
-                .ok_or_else(|| {
-                    ModelError::invalid_config(path, "goes through a value that is not a table")
-                })?
-                .insert(segments[segments.len() - 1].to_string(), value);
-        }
+        apply_overrides(&mut tree, overrides)?;
         Self::checked(tree)
+    }
+
+    /// [`Self::from_file`] with overrides laid over the file before anything is checked, so
+    /// an override may supply what the file leaves to the command line (a store's teacher
+    /// cache, say).
+    pub fn from_file_with_overrides(
+        path: &Path,
+        overrides: &[(String, String)],
+    ) -> Result<Self, ModelError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut tree: serde_json::Value = serde_yaml::from_str(&text)
+            .map_err(|err| ModelError::invalid_config("", err.to_string()).in_file(path))?;
+        if tree.is_null() {
+            tree = serde_json::Value::Object(Default::default());
+        }
+        apply_overrides(&mut tree, overrides)?;
+        Self::checked(tree).map_err(|err| err.in_file(path))
     }
 
     pub fn validate(&self) -> Result<(), ModelError> {
@@ -355,6 +356,33 @@ impl TrainConfig {
             .map_err(|err| invalid("optim.warmup_steps", err.to_string()))?;
         Ok(())
     }
+}
+
+/// Sets each dotted `path` of `tree` to its YAML-parsed value, creating tables on the way.
+fn apply_overrides(
+    tree: &mut serde_json::Value,
+    overrides: &[(String, String)],
+) -> Result<(), ModelError> {
+    let not_a_table =
+        |path: &str| ModelError::invalid_config(path, "goes through a value that is not a table");
+    for (path, text) in overrides {
+        let value: serde_json::Value = serde_yaml::from_str(text)
+            .map_err(|err| ModelError::invalid_config(path, err.to_string()))?;
+        let segments: Vec<&str> = path.split('.').collect();
+        let (last, parents) = segments.split_last().expect("split yields one segment");
+        let mut node = &mut *tree;
+        for segment in parents {
+            node = node
+                .as_object_mut()
+                .ok_or_else(|| not_a_table(path))?
+                .entry(segment.to_string())
+                .or_insert_with(|| serde_json::Value::Object(Default::default()));
+        }
+        node.as_object_mut()
+            .ok_or_else(|| not_a_table(path))?
+            .insert(last.to_string(), value);
+    }
+    Ok(())
 }
 
 #[cfg(test)]
