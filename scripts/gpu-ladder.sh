@@ -9,7 +9,8 @@
 # store is runs/ladder/store. RUNGS (default pixel_resnet) lists the configs; DATA_THREADS
 # (12) sets their decoding threads and SETS adds `PATH=VALUE` overrides; MIN_STEPS (1000)
 # bounds a rung's steps from below, STEPS (unset: calibrated to the time) sets them; EPISODES
-# (2000: 50 per task), EVAL_EPISODES (10 per task: 100 a suite), CAL_STEPS (40), RESERVE_S
+# (2000: 50 per task), EVAL_EPISODES (10 per task: 100 a suite), EVAL_TASKS (10 a suite),
+# EVAL_MAX_STEPS (400), CAL_STEPS (40), RESERVE_S
 # (time kept for evaluation, 150) and DEVICE (cuda) tune it. Results are packed into
 # PACK_TO/PACK_NAME.tar.gz (ladder) after every stage, so a call cut short returns what it
 # finished. RUNGS="" only writes the store (for several instances side by side).
@@ -72,7 +73,8 @@ for i in "${!rungs[@]}"; do
   # One evaluator a suite, side by side: the simulator runs on the CPU.
   for suite in spatial object goal long; do
     "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --suite "$suite" \
-      --episodes-per-task "${EVAL_EPISODES:-10}" --out "$run-eval-$suite" \
+      --episodes-per-task "${EVAL_EPISODES:-10}" --tasks-per-suite "${EVAL_TASKS:-10}" \
+      --max-steps "${EVAL_MAX_STEPS:-400}" --out "$run-eval-$suite" \
       >"$run-eval-$suite.txt" 2>&1 || log "$rung $suite evaluation failed" &
   done
   wait

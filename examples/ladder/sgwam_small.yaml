@@ -5,7 +5,8 @@
 # instruction, no proprioception.
 #
 #   sgwam-dataset synth --out runs/ladder/store --episodes 2000 --image-size 128 --geometry-teacher 64
-#   sgwam-trainer train --config examples/ladder/sgwam_small.yaml --out runs/ladder/sgwam
+#   sgwam-trainer train --config examples/ladder/sgwam_small.yaml --out runs/ladder/sgwam \
+#       --set data.teacher_cache=URL   # the teacher cache URL synth prints
 model:
   kind: sgwam
   backbone: {preset: tiny-2d, embedding_init_std: 1.0}
@@ -35,4 +36,3 @@ data:
   url: runs/ladder/store
   image_size: 128
   threads: 2
-  teacher_cache: runs/ladder/store/teacher-cache/REPLACE_WITH_PRINTED_KEY

@@ -1,7 +1,8 @@
-//! `scripts/gpu-long-run.sh` at toy scale on CPU: it writes both stores, calibrates, trains the
-//! session-9 config, probes the final checkpoint at noise scales 0 and 1, evaluates it and its
-//! random-weight floor, and packs everything, so the one-call GPU run works the first time a
-//! machine starts.
+//! The one-call GPU scripts at toy scale on CPU, so each works the first time a machine
+//! starts: `scripts/gpu-long-run.sh` writes both stores, calibrates, trains the small SG-WAM,
+//! probes the final checkpoint at noise scales 0 and 1, evaluates it and its random-weight
+//! floor, and packs everything; `scripts/gpu-ladder.sh` writes the ladder's store, trains a
+//! rung from its committed config, evaluates it on every suite and packs the results.
 
 use std::path::Path;
 use std::process::Command;
@@ -86,4 +87,59 @@ fn the_long_run_script_trains_probes_evaluates_and_packs() {
     assert!(pack_to.join("long.tar.gz").exists());
     assert!(!pack_to.join("trained.tar.gz").exists());
     std::fs::remove_dir_all(&scratch).ok();
+}
+
+#[test]
+fn the_ladder_script_writes_the_store_trains_a_rung_evaluates_every_suite_and_packs() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let scratch = std::env::temp_dir().join(format!("sgwam-ladder-{}", std::process::id()));
+    let pack_to = scratch.join("out");
+    std::fs::create_dir_all(&pack_to).unwrap();
+    // The script runs from a checkout's root: the rungs' configs are examples/ladder/.
+    std::os::unix::fs::symlink(root.join("examples"), scratch.join("examples")).unwrap();
+    let bin = binary("sgwam-trainer").parent().unwrap().to_path_buf();
+    let status = Command::new(root.join("scripts/gpu-ladder.sh"))
+        .args([bin.to_str().unwrap(), "600"])
+        .current_dir(&scratch)
+        .envs([
+            ("DEVICE", "cpu"),
+            ("RUNGS", "state_mlp"),
+            ("EPISODES", "4"),
+            ("SYNTH_THREADS", "2"),
+            ("DATA_THREADS", "1"),
+            ("STEPS", "3"),
+            ("SETS", "optim.warmup_steps=1 train.batch_size=4"),
+            ("EVAL_EPISODES", "1"),
+            ("EVAL_TASKS", "1"),
+            ("EVAL_MAX_STEPS", "5"),
+            ("PACK_TO", pack_to.to_str().unwrap()),
+        ])
+        .status()
+        .expect("running scripts/gpu-ladder.sh");
+    let work = scratch.join("runs/ladder");
+    assert!(
+        status.success(),
+        "the script failed; see {}",
+        work.display()
+    );
+
+    let runs: Vec<_> = std::fs::read_dir(&work)
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .filter(|path| path.join("checkpoints/step-00000003").is_dir())
+        .collect();
+    assert_eq!(runs.len(), 1, "one trained run: {runs:?}");
+    let run = runs[0].to_str().unwrap().to_owned();
+    for suite in ["spatial", "object", "goal", "long"] {
+        let path = format!("{run}-eval-{suite}/eval.json");
+        let text = std::fs::read_to_string(&path).unwrap_or_else(|err| panic!("{path}: {err}"));
+        let eval: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(eval["kind"], "state_mlp", "{path}");
+        assert_eq!(eval["step"], 3, "{path}");
+        assert_eq!(eval["episodes"].as_array().unwrap().len(), 1, "{path}");
+        assert_eq!(eval["episodes"][0]["suite"], suite, "{path}");
+    }
+    let packed = pack_to.join("ladder.tar.gz");
+    assert!(packed.metadata().unwrap().len() > 0, "{}", packed.display());
+    let _ = std::fs::remove_dir_all(&scratch);
 }
