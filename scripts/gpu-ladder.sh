@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The ladder's camera rungs at scale in one time-limited GPU call (docs/replication.md):
-# a store of EPISODES demonstrations, then each rung of RUNGS trained for as many steps as its
-# share of the time allows and evaluated closed loop on the same machine.
+# The ladder's rungs at scale within a time budget on a GPU machine (docs/replication.md): a
+# store of EPISODES demonstrations, then each rung of RUNGS trained for as many steps as its
+# share of the budget allows and evaluated closed loop on the same machine.
 #
 #   scripts/gpu-ladder.sh BIN_DIR LIMIT_S
 #
@@ -12,8 +12,10 @@
 # (2000: 50 per task), EVAL_EPISODES (10 per task: 100 a suite), EVAL_TASKS (10 a suite),
 # EVAL_MAX_STEPS (400), CAL_STEPS (40), RESERVE_S
 # (time kept for evaluation, 150) and DEVICE (cuda) tune it. Results are packed into
-# PACK_TO/PACK_NAME.tar.gz (ladder) after every stage, so a call cut short returns what it
-# finished. RUNGS="" only writes the store (for several instances side by side).
+# PACK_TO/PACK_NAME.tar.gz (ladder) after every stage, so a run cut short keeps what it
+# finished. SYNTH_THREADS (16) writes the store; an existing store is reused whatever
+# EPISODES says; RUNGS="" only writes it, so that several rungs can then train side by
+# side. Rungs that need a teacher cache (sgwam_small) are not run by this script.
 set -uo pipefail
 bin=$(cd "${1:?usage: BIN_DIR LIMIT_S}" && pwd)
 limit=${2:?time limit in seconds}
@@ -43,7 +45,7 @@ fi
 pack
 
 rungs=(${RUNGS-pixel_resnet})
-# Decoding threads for the machine's cores (the configs are sized for a 2-core one).
+# Decoding threads for the machine's cores (the committed configs use 2).
 sets=(--set "data.threads=${DATA_THREADS:-12}")
 for extra in ${SETS:-}; do sets+=(--set "$extra"); done
 for i in "${!rungs[@]}"; do
@@ -58,7 +60,8 @@ for i in "${!rungs[@]}"; do
   "$bin/sgwam-trainer" train --config "examples/ladder/$rung.yaml" --out "$cal" \
     --steps "${CAL_STEPS:-40}" --set optim.warmup_steps=1 --set train.checkpoint_every=0 \
     "${sets[@]}" --device "$device" >"$cal.txt" 2>&1 || { log "$rung calibration failed"; pack; continue; }
-  per_step=$(python3 -c "print(($(date +%s) - $start) / ${CAL_STEPS:-40})")
+  # Start-up is counted in: an overestimate, so the budget holds.
+  per_step=$(python3 -c "print(max(0.01, ($(date +%s) - $start) / ${CAL_STEPS:-40}))")
   left=$((limit - $(elapsed) - ${RESERVE_S:-150} * (${#rungs[@]} - i)))
   share=$((left / (${#rungs[@]} - i)))
   steps=$(python3 -c "print(max(${MIN_STEPS:-1000}, int($share / $per_step) // 500 * 500))")

@@ -429,4 +429,20 @@ fn views_left_out_are_empty_and_everything_else_is_the_same() {
             assert_eq!(sample.main_image.data.is_empty(), !current);
         }
     }
+    // Spatial augmentation has nothing to crop in a sample without images.
+    let config = LoaderConfig {
+        views: sgwam_dataset::LoaderViews::None,
+        augmentation: AugmentationConfig {
+            spatial: true,
+            ..AugmentationConfig::default()
+        },
+        ..config()
+    };
+    let samples = take(&mut Loader::new(&url, config).unwrap(), 2);
+    assert!(
+        samples
+            .iter()
+            .flatten()
+            .all(|s| s.main_image.data.is_empty())
+    );
 }

@@ -22,6 +22,6 @@ train:
 data:
   kind: store
   url: runs/ladder/store
-  # The views are not read; the smallest resize keeps decoding cheap.
+  # The views are neither read nor decoded; this only sizes what serving resizes.
   image_size: 32
   threads: 2

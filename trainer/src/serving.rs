@@ -34,8 +34,9 @@ pub struct PolicyInput {
     pub images: Vec<sgwam_dataset::RgbImage>,
     pub instruction: String,
     /// The environment's state in the store's units (for a synthetic store: proprio, then
-    /// the simulator's privileged state); empty when the client sends none. Only the
-    /// state baseline reads it.
+    /// the simulator's privileged state); empty when the client sends none. SG-WAM never
+    /// reads it; the state baseline reads all of it, the pixel baseline its leading
+    /// `model.baseline.proprio_dim` values when that is set.
     pub state: Vec<f32>,
 }
 
@@ -306,6 +307,20 @@ impl ServedPolicy {
         views: &[Vec<RgbImage>],
         inputs: &[PolicyInput],
     ) -> anyhow::Result<tch::Tensor> {
+        // A longer state would be cut to the store's width by the normaliser unnoticed.
+        if policy.kind == crate::baselines::PolicyKind::StateMlp
+            && let Some((i, input)) = inputs
+                .iter()
+                .enumerate()
+                .find(|(_, input)| input.state.len() as i64 != policy.config.state_dim)
+        {
+            anyhow::bail!(
+                "request {i}: state has {} values, the {} policy reads {}",
+                input.state.len(),
+                policy.kind.name(),
+                policy.config.state_dim
+            );
+        }
         let states: Vec<Vec<f32>> = inputs
             .iter()
             .map(|input| match &self.info.normalizer {

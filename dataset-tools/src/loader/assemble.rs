@@ -108,8 +108,10 @@ impl SampleAssembler {
         if self.reader.manifest().orientation != self.config.orientation {
             frames.iter_mut().for_each(RgbImage::rotate_180);
         }
-        let crop_allowed =
-            augmentation.spatial && (!is_main || augmentation.main_view_spatial_allowed);
+        // Frames the configured views leave out are empty: nothing to crop.
+        let crop_allowed = augmentation.spatial
+            && (!is_main || augmentation.main_view_spatial_allowed)
+            && !frames[0].data.is_empty();
         let crop = crop_allowed
             .then(|| CropWindow::sample(frames[0].size(), augmentation.crop_scale, rng));
         let jitter = augmentation

@@ -63,7 +63,9 @@ pub struct BaselineConfig {
     /// Hidden layers of the chunk head.
     pub depth: i64,
     /// Values of the store's state vector (`state_mlp`): a synthetic store's 8-D proprio
-    /// state and the simulator's 65 privileged values. Checked against the store at start.
+    /// state and the simulator's 65 privileged values. Every sample's state is checked
+    /// against it. The privileged values come from the simulator itself, so the evaluator's
+    /// camera and language perturbations do not reach this baseline.
     pub state_dim: i64,
     /// Pixels of the random shift applied to each view during training (DrQ-style
     /// pad-and-crop, the augmentation robomimic and Diffusion Policy depend on); 0 = none.

@@ -85,9 +85,8 @@ impl BaselineBatchBuilder {
             }),
             PolicyKind::PixelResnet => Ok(BaselineInputs {
                 states: (self.proprio_dim > 0)
-                    .then(|| self.state_tensor(states))
-                    .transpose()?
-                    .map(|s| s.narrow(1, 0, self.proprio_dim)),
+                    .then(|| self.proprio_tensor(states))
+                    .transpose()?,
                 views: Some(view_tensor(views)?),
                 text: Some(instruction_ids(instructions, self.text_buckets)),
             }),
@@ -130,6 +129,25 @@ impl BaselineBatchBuilder {
             actions: Tensor::from_slice(&actions).view([b, horizon as i64, dim as i64]),
             action_mask: Tensor::from_slice(&mask).view([b, horizon as i64]),
         })
+    }
+
+    /// `[B, proprio_dim]`: the leading values of each state, which may be longer.
+    fn proprio_tensor(&self, states: &[&[f32]]) -> Result<Tensor, ModelError> {
+        let n = self.proprio_dim as usize;
+        let mut flat = Vec::with_capacity(states.len() * n);
+        for (index, state) in states.iter().enumerate() {
+            if state.len() < n {
+                return Err(ModelError::Input {
+                    name: format!("sample {index} state"),
+                    message: format!(
+                        "has {} values, model.baseline.proprio_dim reads {n}",
+                        state.len()
+                    ),
+                });
+            }
+            flat.extend_from_slice(&state[..n]);
+        }
+        Ok(Tensor::from_slice(&flat).view([states.len() as i64, self.proprio_dim]))
     }
 
     fn state_tensor(&self, states: &[&[f32]]) -> Result<Tensor, ModelError> {

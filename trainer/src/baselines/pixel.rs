@@ -68,7 +68,7 @@ impl BasicBlock {
     }
 }
 
-/// `[B, 3, S, S]` images in [0, 1] → `[B, 2K]` keypoints (x then y per keypoint).
+/// `[B, 3, S, S]` images in [0, 1] → `[B, 2K]` keypoints `[x_1..x_K, y_1..y_K]`.
 #[derive(Debug)]
 pub struct KeypointEncoder {
     stem: nn::Conv2D,
