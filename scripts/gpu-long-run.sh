@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # One long training of the full small SG-WAM in one time-limited call, then its probe and its
 # closed-loop evaluation on the same machine: does more optimisation teach the policy where to
-# go? (docs/replication.md, session 9: after 2000 CPU steps its horizontal chunk error is a
+# go? (docs/replication.md: after 2000 CPU steps its horizontal chunk error is a
 # constant chunk's.)
 #
 #   scripts/gpu-long-run.sh BIN_DIR WORK_DIR LIMIT_S
 #
 # 1. Writes a training store (EPISODES, default 800, seed 0) and a held-out store (HELD_EPISODES,
 #    80, seed 7) with the simulator's geometry teacher.
-# 2. Times CAL_STEPS (60) training steps, then trains the session-9 config (tiny backbone,
+# 2. Times CAL_STEPS (60) training steps, then trains the small SG-WAM config (tiny backbone,
 #    unit-scale token embeddings, expert 128 x 4, tau ~ Beta(1.5, 1), N_q = 8,
 #    lambda_geo = lambda_pred = 0.1; batch BATCH, default 64) for as many steps as fit in
 #    LIMIT_S less RESERVE_S (180), rounded down to ROUND (100) and at least MIN_STEPS (200).

@@ -49,7 +49,7 @@ fn the_long_run_script_trains_probes_evaluates_and_packs() {
         work.display()
     );
 
-    // The final checkpoint, with the run's own config: the session-9 model on the store the
+    // The final checkpoint, with the run's own config: the small SG-WAM on the store the
     // script wrote, for the calibrated number of steps.
     let checkpoints: Vec<_> = std::fs::read_dir(work.join("run/checkpoints"))
         .unwrap()

@@ -161,7 +161,7 @@ pub struct ActionExpertConfig {
     /// Scale of the Gaussian the inference integration starts from: 1 samples the learned
     /// chunk distribution (the paper's inference); 0 integrates from its centre, one
     /// deterministic chunk per observation. A small policy whose chunk distribution is still
-    /// wide executes a random walk when it samples (docs/replication.md, session 9); a
+    /// wide executes a random walk when it samples (docs/replication.md); a
     /// deployment knob like a language model's temperature, not used in training.
     pub inference_noise_scale: f64,
 }
