@@ -8,7 +8,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use sgwam_proto::v1::job_service_client::JobServiceClient;
-use sgwam_proto::v1::{GetJobRequest, Job, JobState};
+use sgwam_proto::v1::{GetJobRequest, Job, JobSpec, JobState, SubmitJobRequest};
 use tonic::transport::Channel;
 
 /// The bearer token of test clusters.
@@ -176,6 +176,18 @@ fn with_token(mut request: tonic::Request<()>) -> Result<tonic::Request<()>, ton
         .map_err(|_| tonic::Status::internal("token"))?;
     request.metadata_mut().insert("authorization", value);
     Ok(request)
+}
+
+/// Submits `spec` and returns the new job's id.
+pub async fn submit(client: &mut JobClient, spec: JobSpec) -> String {
+    client
+        .submit_job(SubmitJobRequest { spec: Some(spec) })
+        .await
+        .expect("SubmitJob")
+        .into_inner()
+        .job
+        .expect("a job")
+        .job_id
 }
 
 /// The job now; retries while the coordinator is away (it may be restarting).

@@ -7,9 +7,9 @@ use std::time::Duration;
 
 use sgwam_proto::v1::{
     DeviceKind, EvaluationSpec, EvaluationState, JobSpec, JobState, ListCheckpointsRequest,
-    SubmitJobRequest, TrainingConfig,
+    TrainingConfig,
 };
-use sgwam_tests::cluster::{Cluster, terminal, wait_for};
+use sgwam_tests::cluster::{Cluster, submit, terminal, wait_for};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_job_with_an_evaluation_succeeds_with_its_rates_per_suite() {
@@ -36,14 +36,7 @@ async fn a_job_with_an_evaluation_succeeds_with_its_rates_per_suite() {
         }),
         ..Default::default()
     };
-    let job_id = client
-        .submit_job(SubmitJobRequest { spec: Some(spec) })
-        .await
-        .expect("SubmitJob")
-        .into_inner()
-        .job
-        .expect("a job")
-        .job_id;
+    let job_id = submit(&mut client, spec).await;
     let finished = wait_for(
         &mut client,
         &job_id,

@@ -12,9 +12,9 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use sgwam_proto::v1::{
     DeviceKind, GetMetricsRequest, JobSpec, JobState, ListCheckpointsRequest, ListJobsRequest,
-    SeriesPoint, SubmitJobRequest, TrainingConfig,
+    SeriesPoint, TrainingConfig,
 };
-use sgwam_tests::cluster::{Cluster, JobClient, job, terminal, wait_for};
+use sgwam_tests::cluster::{Cluster, JobClient, job, submit, terminal, wait_for};
 use sgwam_tests::read_tensors;
 
 const JOB_TIMEOUT: Duration = Duration::from_secs(600);
@@ -34,17 +34,6 @@ fn spec(name: &str, world_size: u32, steps: u64, checkpoint_every: u64) -> JobSp
         }),
         ..Default::default()
     }
-}
-
-async fn submit(client: &mut JobClient, spec: JobSpec) -> String {
-    client
-        .submit_job(SubmitJobRequest { spec: Some(spec) })
-        .await
-        .expect("SubmitJob")
-        .into_inner()
-        .job
-        .expect("a job")
-        .job_id
 }
 
 /// The job's visible curve of `name` (one branch across runs).
