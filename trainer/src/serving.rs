@@ -64,13 +64,20 @@ pub struct ServedPolicy {
     image_config: ImageProcessorConfig,
 }
 
-/// The training-time policy of a checkpoint with its online parameters loaded, its config
-/// and its step.
+/// The training-time SG-WAM policy of a checkpoint with its online parameters loaded, its
+/// config and its step.
 pub fn policy_from_checkpoint(
     dir: &Path,
     device: Device,
 ) -> anyhow::Result<(SgWamPolicy, TrainConfig, u64)> {
-    checkpoint_policy(dir, device, true)
+    match any_checkpoint_policy(dir, device, true)? {
+        (Policy::SgWam(policy), config, step) => Ok((policy, config, step)),
+        (Policy::Baseline(_), config, _) => anyhow::bail!(
+            "{} holds a {} baseline, not an SG-WAM policy",
+            dir.display(),
+            config.model.kind.name()
+        ),
+    }
 }
 
 /// A checkpoint's policy of any `model.kind`, its config and its step; with `load_weights`
@@ -82,33 +89,14 @@ fn any_checkpoint_policy(
 ) -> anyhow::Result<(Policy, TrainConfig, u64)> {
     let checkpoint = read_checkpoint(dir)?;
     let config = checkpoint_config(&checkpoint)?;
-    if !config.model.kind.is_baseline() {
-        let (policy, config, step) = checkpoint_policy(dir, device, load_weights)?;
-        return Ok((Policy::SgWam(policy), config, step));
-    }
-    let policy = BaselinePolicy::new(&config.model, device)?;
+    let policy = if config.model.kind.is_baseline() {
+        Policy::Baseline(BaselinePolicy::new(&config.model, device)?)
+    } else {
+        Policy::SgWam(checkpoint_architecture(&checkpoint, device)?.0)
+    };
     if load_weights {
         copy_into(
             &policy.variables(),
-            &checkpoint.tensor_map(ONLINE_FILE)?,
-            ONLINE_FILE,
-        )?;
-    }
-    Ok((Policy::Baseline(policy), config, checkpoint.step))
-}
-
-/// [`policy_from_checkpoint`], or with `load_weights` false the same architecture with
-/// fresh random weights (the evaluator's sanity floor).
-fn checkpoint_policy(
-    dir: &Path,
-    device: Device,
-    load_weights: bool,
-) -> anyhow::Result<(SgWamPolicy, TrainConfig, u64)> {
-    let checkpoint = read_checkpoint(dir)?;
-    let (policy, config) = checkpoint_architecture(&checkpoint, device)?;
-    if load_weights {
-        copy_into(
-            &policy.vs.variables(),
             &checkpoint.tensor_map(ONLINE_FILE)?,
             ONLINE_FILE,
         )?;
@@ -145,8 +133,9 @@ impl ServedPolicy {
         store_url: Option<&str>,
         load_weights: bool,
     ) -> anyhow::Result<Self> {
-        let (policy, info) = if dir.join(DEPLOYED_WEIGHTS).exists() {
-            let policy = Policy::SgWam(SgWamPolicy::load_deployed(dir, device)?);
+        let (policy, model, info) = if dir.join(DEPLOYED_WEIGHTS).exists() {
+            let policy = SgWamPolicy::load_deployed(dir, device)?;
+            let model = policy.config.clone();
             let normalizer = store_url
                 .map(|url| store_normalizer(url, Default::default(), false))
                 .transpose()?;
@@ -156,9 +145,10 @@ impl ServedPolicy {
                 image_size: None,
                 normalizer,
             };
-            (policy, info)
+            (Policy::SgWam(policy), model, info)
         } else {
             let (policy, config, step) = any_checkpoint_policy(dir, device, load_weights)?;
+            let model = config.model.clone();
             let with_state = config.model.kind.reads_state(&config.model.baseline);
             let (image_size, normalizer) = match config.data {
                 DataConfig::Store {
@@ -181,11 +171,7 @@ impl ServedPolicy {
                 image_size,
                 normalizer,
             };
-            (policy, info)
-        };
-        let model = match &policy {
-            Policy::SgWam(policy) => policy.config.clone(),
-            Policy::Baseline(_) => checkpoint_config(&read_checkpoint(dir)?)?.model,
+            (policy, model, info)
         };
         let tokenizer_file = dir.join("tokenizer.json");
         let tokenizer = match &model.backbone.pretrained {
