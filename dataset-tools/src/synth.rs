@@ -5,6 +5,11 @@
 //! [`SynthConfig::tasks`], the `i % n`-th listed task), with a layout and expert noise seeded
 //! by `(seed, i, attempt)`; an attempt the expert does not finish within
 //! `max_steps` is discarded and retried, as LIBERO keeps only successful demonstrations.
+//!
+//! With [`SynthConfig::perturbation`] the executed action is the expert's command plus
+//! temporally correlated noise while the store records the command (DART, Laskey et al.
+//! 2017): the demonstrations then visit the states a slightly wrong policy drifts into and
+//! show how the expert corrects from there, which plain demonstrations never do.
 //! Episodes are simulated and encoded on several threads but written in order, so the store
 //! is the same for any thread count.
 //!
@@ -15,7 +20,7 @@
 use crate::codec::ImageCodec;
 use crate::error::{DatasetError, Result};
 use crate::image::ImageSize;
-use crate::rng::derive_seed;
+use crate::rng::{Rng, derive_seed};
 use crate::sample::Action;
 use crate::sim::geometry_teacher::CELL_STATISTICS;
 use crate::sim::render::render_main_points;
@@ -47,7 +52,15 @@ pub struct SynthConfig {
     /// Also compute the simulator's geometry teacher (features of this width, the policy's
     /// `teacher_dim`) for every main-view frame; [`write_geometry_teacher_cache`] writes them.
     pub geometry_teacher_dim: Option<u32>,
+    /// Standard deviation of the noise added to the executed x/y/z command, as a fraction of
+    /// the full-scale action (0 executes what is recorded). The noise is an AR(1) process
+    /// with [`PERTURBATION_CORRELATION`], so it pushes the gripper off its path for a few
+    /// steps instead of averaging out within one.
+    pub perturbation: f32,
 }
+
+/// Step-to-step correlation of the execution noise of [`SynthConfig::perturbation`].
+pub const PERTURBATION_CORRELATION: f32 = 0.8;
 
 impl Default for SynthConfig {
     fn default() -> Self {
@@ -63,6 +76,7 @@ impl Default for SynthConfig {
             overwrite: false,
             threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
             geometry_teacher_dim: None,
+            perturbation: 0.0,
         }
     }
 }
@@ -95,6 +109,7 @@ pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpi
         let seed = derive_seed(&[config.seed, index, attempt]);
         let mut sim = TabletopSim::new(sim_config, suite.task(task_id), seed);
         let mut expert = ScriptedExpert::new(seed);
+        let mut noise = ExecutionNoise::new(config.perturbation, derive_seed(&[seed, 1]));
         let mut frames = Vec::new();
         let mut geometry = Vec::new();
         loop {
@@ -112,7 +127,7 @@ pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpi
                 action,
                 state,
             });
-            let outcome = sim.step(&action);
+            let outcome = sim.step(&noise.perturb(action));
             if outcome.success && expert.is_done() {
                 return Ok(SyntheticEpisode {
                     suite,
@@ -135,6 +150,38 @@ pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpi
             suite.name()
         ),
     ))
+}
+
+/// The execution noise of [`SynthConfig::perturbation`].
+struct ExecutionNoise {
+    std: f32,
+    state: [f32; 3],
+    rng: Rng,
+}
+
+impl ExecutionNoise {
+    fn new(std: f32, seed: u64) -> Self {
+        ExecutionNoise {
+            std,
+            state: [0.0; 3],
+            rng: Rng::new(seed),
+        }
+    }
+
+    /// `action` with the next noise sample added to its translation.
+    fn perturb(&mut self, mut action: Action) -> Action {
+        if self.std == 0.0 {
+            return action;
+        }
+        let rho = PERTURBATION_CORRELATION;
+        // Stationary standard deviation `std` whatever the correlation.
+        let innovation = self.std * (1.0 - rho * rho).sqrt();
+        for (d, state) in self.state.iter_mut().enumerate() {
+            *state = rho * *state + innovation * self.rng.normal();
+            action[d] = (action[d] + *state).clamp(-1.0, 1.0);
+        }
+        action
+    }
 }
 
 /// The task of episode `index`.
@@ -190,8 +237,17 @@ pub fn write_synthetic_store_with_geometry(
     if config.episodes == 0 {
         return Err(DatasetError::config("episodes", "must be at least 1"));
     }
-    // A bad task list fails before anything is written.
+    // A bad task list or noise level fails before anything is written.
     episode_task(config, 0)?;
+    if !(0.0..=1.0).contains(&config.perturbation) {
+        return Err(DatasetError::config(
+            "perturbation",
+            format!(
+                "{} is not a fraction of the full-scale action in [0, 1]",
+                config.perturbation
+            ),
+        ));
+    }
     let selection = match &config.tasks {
         Some(tasks) => {
             let tasks: Vec<String> = tasks
@@ -216,11 +272,13 @@ pub fn write_synthetic_store_with_geometry(
             wrist_camera: ImageSize::square(config.image_size),
             state_dim: STATE_DIM + PRIVILEGED_STATE_DIM,
             created_by: format!(
-                "sgwam-dataset {} synth {selection} --episodes {} --seed {} --image-size {}",
+                "sgwam-dataset {} synth {selection} --episodes {} --seed {} --image-size {} \
+                 --perturbation {}",
                 env!("CARGO_PKG_VERSION"),
                 config.episodes,
                 config.seed,
-                config.image_size
+                config.image_size,
+                config.perturbation
             ),
             overwrite: config.overwrite,
         },

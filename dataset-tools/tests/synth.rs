@@ -202,3 +202,65 @@ fn a_task_list_writes_only_those_tasks_and_a_bad_one_writes_nothing() {
     assert!(err.to_string().contains("goal:10"), "{err}");
     assert!(!bad.exists(), "a refused task list wrote {}", bad.display());
 }
+
+/// DART-style perturbation: the store records the expert's commands, but the gripper
+/// executed them with noise, so replaying the commands leaves the recorded path; the expert
+/// still completes every episode from the states the noise pushed it into.
+#[test]
+fn perturbed_demonstrations_record_commands_that_the_noise_moved_off_their_path() {
+    let config = SynthConfig {
+        perturbation: 0.3,
+        ..config(1)
+    };
+    for index in 0..4u64 {
+        let episode = generate_episode(&config, index).unwrap();
+        let mut sim = TabletopSim::new(
+            SimConfig {
+                image_size: 32,
+                max_steps: config.max_steps,
+            },
+            episode.suite.task(episode.task_id),
+            episode.seed,
+        );
+        let mut drift = 0.0f32;
+        for frame in &episode.frames {
+            let state = &sim.observe().state;
+            // The proprio state starts with the gripper's position.
+            drift = drift.max(
+                (0..3)
+                    .map(|d| (state[d] - frame.state[d]).abs())
+                    .fold(0.0, f32::max),
+            );
+            sim.step(&frame.action);
+        }
+        assert!(
+            drift > 0.01,
+            "episode {index}: replaying the commands follows the executed path ({drift})"
+        );
+    }
+    // The first command is the one the unperturbed expert gives: the noise acts on
+    // execution, never on what is recorded.
+    let clean = generate_episode(
+        &SynthConfig {
+            perturbation: 0.0,
+            ..config.clone()
+        },
+        0,
+    )
+    .unwrap();
+    let noisy = generate_episode(&config, 0).unwrap();
+    if clean.seed == noisy.seed {
+        assert_eq!(clean.frames[0].action, noisy.frames[0].action);
+    }
+}
+
+#[test]
+fn a_perturbation_outside_zero_to_one_is_refused_by_name() {
+    let path = temp_path("synth-perturbation");
+    let config = SynthConfig {
+        perturbation: 1.5,
+        ..config(1)
+    };
+    let err = write_synthetic_store(path.to_str().unwrap(), &config, |_| {}).unwrap_err();
+    assert!(err.to_string().contains("perturbation"), "{err}");
+}

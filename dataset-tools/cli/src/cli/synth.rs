@@ -47,6 +47,11 @@ pub struct SynthArgs {
     /// VGGT-sized projector).
     #[arg(long, value_name = "DIM", num_args = 0..=1, default_missing_value = "2048")]
     geometry_teacher: Option<u32>,
+    /// Execute each command with correlated noise of this standard deviation (a fraction of
+    /// the full-scale action) while recording the command, so the demonstrations show how
+    /// the expert recovers from drift (DART); 0 executes what is recorded.
+    #[arg(long, default_value_t = 0.0)]
+    perturbation: f32,
 }
 
 /// Parses `png`, `raw`, `jpeg` or `jpeg:90`.
@@ -99,6 +104,7 @@ pub fn run(args: SynthArgs) -> anyhow::Result<ExitCode> {
         overwrite: args.overwrite,
         threads: args.threads.unwrap_or(defaults.threads),
         geometry_teacher_dim: args.geometry_teacher,
+        perturbation: args.perturbation,
         ..defaults
     };
     if args.geometry_teacher == Some(0) {
