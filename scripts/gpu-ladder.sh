@@ -13,9 +13,12 @@
 # EVAL_MAX_STEPS (400), CAL_STEPS (40), RESERVE_S
 # (time kept for evaluation, 150) and DEVICE (cuda) tune it. Results are packed into
 # PACK_TO/PACK_NAME.tar.gz (ladder) after every stage, so a run cut short keeps what it
-# finished. SYNTH_THREADS (16) writes the store; an existing store is reused whatever
-# EPISODES says; RUNGS="" only writes it, so that several rungs can then train side by
-# side. Rungs that need a teacher cache (sgwam_small) are not run by this script.
+# finished. SYNTH_THREADS (16) writes the store and SYNTH_ARGS adds `sgwam-dataset synth`
+# flags (`--perturbation 0.05`, `--geometry-teacher 64`); an existing store is reused whatever
+# EPISODES says. A store with a geometry-teacher cache hands it to every rung as
+# `data.teacher_cache` (sgwam_small needs one). SIDE_BY_SIDE=1 trains and evaluates the
+# rungs concurrently on the one card; a RUNGS entry RUNG:STEPS fixes that rung's steps
+# (with SIDE_BY_SIDE every rung needs them, from its entry or STEPS: no calibration).
 set -uo pipefail
 bin=$(cd "${1:?usage: BIN_DIR LIMIT_S}" && pwd)
 limit=${2:?time limit in seconds}
@@ -29,7 +32,10 @@ torch_lib=$(python3 -c 'import os, torch; print(os.path.join(os.path.dirname(tor
 [ -n "$torch_lib" ] && export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 pack() {
   [ -n "${PACK_TO:-}" ] || return 0
-  tar -czf "$PACK_TO/${PACK_NAME:-ladder}.tar.gz" --exclude='*.safetensors' --exclude=store "$work"
+  # Rungs side by side pack concurrently: each writes its own file, then renames it.
+  local tarball="$PACK_TO/${PACK_NAME:-ladder}.tar.gz"
+  tar -czf "$tarball.$BASHPID" --exclude='*.safetensors' --exclude=store "$work" 2>/dev/null
+  mv -f "$tarball.$BASHPID" "$tarball"
 }
 last_checkpoint() { ls -d "$1"/checkpoints/step-* 2>/dev/null | sort | tail -1; }
 
@@ -38,7 +44,7 @@ if [ -f "$work/store/manifest.json" ]; then
 else
 log "synth: ${EPISODES:-2000} episodes"
 "$bin/sgwam-dataset" synth --out "$work/store" --episodes "${EPISODES:-2000}" --seed 0 \
-  --image-size 128 --threads "${SYNTH_THREADS:-16}" >"$work/synth.txt" 2>&1 \
+  --image-size 128 --threads "${SYNTH_THREADS:-16}" ${SYNTH_ARGS:-} >"$work/synth.txt" 2>&1 \
   || { log "synth failed"; pack; exit 1; }
 log "store written: $(du -sh "$work/store" | cut -f1)"
 fi
@@ -48,18 +54,24 @@ rungs=(${RUNGS-pixel_resnet})
 # Decoding threads for the machine's cores (the committed configs use 2).
 sets=(--set "data.threads=${DATA_THREADS:-12}")
 for extra in ${SETS:-}; do sets+=(--set "$extra"); done
-for i in "${!rungs[@]}"; do
-  rung=${rungs[$i]}
-  run="$work/$rung-$(date +%s)"
-  cal="$run-calibration"
+cache=$(ls -d "$work"/store/teacher-cache/* 2>/dev/null | head -1)
+
+run_rung() {
+  # An entry is RUNG or RUNG:STEPS.
+  local i=$1 entry=${rungs[$1]}
+  local rung=${entry%%:*} steps=${STEPS:-}
+  [ "$entry" != "$rung" ] && steps=${entry#*:}
+  local run="$work/$rung-$(date +%s)" checkpoint
+  local cal="$run-calibration" start per_step left share
   start=$(date +%s)
-  if [ -n "${STEPS:-}" ]; then
-    steps=$STEPS
+  local -a sets=("${sets[@]}")
+  case "$rung" in sgwam*) [ -n "$cache" ] && sets+=(--set "data.teacher_cache=$cache") ;; esac
+  if [ -n "$steps" ]; then
     log "$rung: $steps steps"
   else
   "$bin/sgwam-trainer" train --config "examples/ladder/$rung.yaml" --out "$cal" \
     --steps "${CAL_STEPS:-40}" --set optim.warmup_steps=1 --set train.checkpoint_every=0 \
-    "${sets[@]}" --device "$device" >"$cal.txt" 2>&1 || { log "$rung calibration failed"; pack; continue; }
+    "${sets[@]}" --device "$device" >"$cal.txt" 2>&1 || { log "$rung calibration failed"; pack; return 0; }
   # Start-up is counted in: an overestimate, so the budget holds.
   per_step=$(python3 -c "print(max(0.01, ($(date +%s) - $start) / ${CAL_STEPS:-40}))")
   left=$((limit - $(elapsed) - ${RESERVE_S:-150} * (${#rungs[@]} - i)))
@@ -72,7 +84,7 @@ for i in "${!rungs[@]}"; do
   checkpoint=$(last_checkpoint "$run")
   log "$rung trained: $checkpoint"
   pack
-  [ -n "$checkpoint" ] || continue
+  [ -n "$checkpoint" ] || return 0
   # One evaluator a suite, side by side: the simulator runs on the CPU.
   for suite in spatial object goal long; do
     "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --suite "$suite" \
@@ -83,6 +95,18 @@ for i in "${!rungs[@]}"; do
   wait
   log "$rung evaluated"
   pack
-done
+}
+
+if [ "${SIDE_BY_SIDE:-0}" = 1 ]; then
+  for entry in "${rungs[@]}"; do
+    [ -n "${STEPS:-}" ] || [ "$entry" != "${entry%%:*}" ] \
+      || { log "SIDE_BY_SIDE needs STEPS or RUNG:STEPS ($entry)"; exit 1; }
+  done
+  for i in "${!rungs[@]}"; do run_rung "$i" & done
+  wait
+else
+  for i in "${!rungs[@]}"; do run_rung "$i"; done
+fi
+pack
 log "done"
 cat "$work"/*-eval-*.txt 2>/dev/null

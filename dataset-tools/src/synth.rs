@@ -6,10 +6,12 @@
 //! by `(seed, i, attempt)`; an attempt the expert does not finish within
 //! `max_steps` is discarded and retried, as LIBERO keeps only successful demonstrations.
 //!
-//! With [`SynthConfig::perturbation`] the executed action is the expert's command plus
-//! temporally correlated noise while the store records the command (DART, Laskey et al.
-//! 2017): the demonstrations then visit the states a slightly wrong policy drifts into and
-//! show how the expert corrects from there, which plain demonstrations never do.
+//! With [`SynthConfig::perturbation`] the gripper sometimes drifts: for a few steps it
+//! executes a random translation instead of the expert's command, while the store records
+//! the command at every state (DART, Laskey et al. 2017). The demonstrations then visit the
+//! states a slightly wrong policy drifts into and show the expert correcting from there,
+//! which plain demonstrations never do. (Noise added to each command would not: the expert
+//! cancels the whole position error every step, so such noise never accumulates.)
 //! Episodes are simulated and encoded on several threads but written in order, so the store
 //! is the same for any thread count.
 //!
@@ -52,15 +54,18 @@ pub struct SynthConfig {
     /// Also compute the simulator's geometry teacher (features of this width, the policy's
     /// `teacher_dim`) for every main-view frame; [`write_geometry_teacher_cache`] writes them.
     pub geometry_teacher_dim: Option<u32>,
-    /// Standard deviation of the noise added to the executed x/y/z command, as a fraction of
-    /// the full-scale action (0 executes what is recorded). The noise is an AR(1) process
-    /// with [`PERTURBATION_CORRELATION`], so it pushes the gripper off its path for a few
-    /// steps instead of averaging out within one.
+    /// Probability that a step starts a drift of [`DRIFT_STEPS`] steps in which the gripper
+    /// translates in a random direction at [`DRIFT_SPEED`] instead of as commanded (the
+    /// commands are still recorded); 0 executes what is recorded.
     pub perturbation: f32,
 }
 
-/// Step-to-step correlation of the execution noise of [`SynthConfig::perturbation`].
-pub const PERTURBATION_CORRELATION: f32 = 0.8;
+/// Steps one drift of [`SynthConfig::perturbation`] lasts.
+pub const DRIFT_STEPS: u32 = 5;
+
+/// Speed of a drift, as a fraction of the full-scale translation: five steps take the
+/// gripper about 6 cm off its path, the size of a policy's miss.
+pub const DRIFT_SPEED: f32 = 0.5;
 
 impl Default for SynthConfig {
     fn default() -> Self {
@@ -152,35 +157,49 @@ pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpi
     ))
 }
 
-/// The execution noise of [`SynthConfig::perturbation`].
+/// The drifts of [`SynthConfig::perturbation`].
 struct ExecutionNoise {
-    std: f32,
-    state: [f32; 3],
+    probability: f32,
+    /// Steps left in the current drift, and its translation.
+    left: u32,
+    direction: [f32; 3],
     rng: Rng,
 }
 
 impl ExecutionNoise {
-    fn new(std: f32, seed: u64) -> Self {
+    fn new(probability: f32, seed: u64) -> Self {
         ExecutionNoise {
-            std,
-            state: [0.0; 3],
+            probability,
+            left: 0,
+            direction: [0.0; 3],
             rng: Rng::new(seed),
         }
     }
 
-    /// `action` with the next noise sample added to its translation.
+    /// What the gripper executes when the expert commands `action`.
     fn perturb(&mut self, mut action: Action) -> Action {
-        if self.std == 0.0 {
+        if self.probability == 0.0 {
             return action;
         }
-        let rho = PERTURBATION_CORRELATION;
-        // Stationary standard deviation `std` whatever the correlation.
-        let innovation = self.std * (1.0 - rho * rho).sqrt();
-        for (d, state) in self.state.iter_mut().enumerate() {
-            *state = rho * *state + innovation * self.rng.normal();
-            action[d] = (action[d] + *state).clamp(-1.0, 1.0);
+        if self.left == 0 && self.rng.next_f32() < self.probability {
+            self.left = DRIFT_STEPS;
+            self.direction = self.random_direction();
+        }
+        if self.left > 0 {
+            self.left -= 1;
+            for d in 0..3 {
+                action[d] = DRIFT_SPEED * self.direction[d];
+            }
         }
         action
+    }
+
+    /// A unit vector, mostly horizontal: a drift down would only press on the table.
+    fn random_direction(&mut self) -> [f32; 3] {
+        let angle = self.rng.uniform(0.0, std::f32::consts::TAU);
+        let z = self.rng.uniform(-0.3, 0.5);
+        let horizontal = (1.0 - z * z).sqrt();
+        [horizontal * angle.cos(), horizontal * angle.sin(), z]
     }
 }
 
@@ -243,7 +262,7 @@ pub fn write_synthetic_store_with_geometry(
         return Err(DatasetError::config(
             "perturbation",
             format!(
-                "{} is not a fraction of the full-scale action in [0, 1]",
+                "{} is not a probability in [0, 1]",
                 config.perturbation
             ),
         ));

@@ -204,12 +204,12 @@ fn a_task_list_writes_only_those_tasks_and_a_bad_one_writes_nothing() {
 }
 
 /// DART-style perturbation: the store records the expert's commands, but the gripper
-/// executed them with noise, so replaying the commands leaves the recorded path; the expert
-/// still completes every episode from the states the noise pushed it into.
+/// sometimes drifted instead, so replaying the commands leaves the recorded path; the expert
+/// still completes every episode from the states the drifts pushed it into.
 #[test]
 fn perturbed_demonstrations_record_commands_that_the_noise_moved_off_their_path() {
     let config = SynthConfig {
-        perturbation: 0.3,
+        perturbation: 0.05,
         ..config(1)
     };
     for index in 0..4u64 {

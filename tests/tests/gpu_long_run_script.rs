@@ -90,7 +90,7 @@ fn the_long_run_script_trains_probes_evaluates_and_packs() {
 }
 
 #[test]
-fn the_ladder_script_writes_the_store_trains_a_rung_evaluates_every_suite_and_packs() {
+fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_suite_and_packs() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let scratch = std::env::temp_dir().join(format!("sgwam-ladder-{}", std::process::id()));
     let pack_to = scratch.join("out");
@@ -103,11 +103,13 @@ fn the_ladder_script_writes_the_store_trains_a_rung_evaluates_every_suite_and_pa
         .current_dir(&scratch)
         .envs([
             ("DEVICE", "cpu"),
-            ("RUNGS", "state_mlp"),
+            // Each rung's steps from its entry, both trained and evaluated at once.
+            ("RUNGS", "state_mlp:3 pixel_resnet:2"),
+            ("SIDE_BY_SIDE", "1"),
             ("EPISODES", "4"),
             ("SYNTH_THREADS", "2"),
+            ("SYNTH_ARGS", "--perturbation 0.05"),
             ("DATA_THREADS", "1"),
-            ("STEPS", "3"),
             ("SETS", "optim.warmup_steps=1 train.batch_size=4"),
             ("EVAL_EPISODES", "1"),
             ("EVAL_TASKS", "1"),
@@ -123,21 +125,29 @@ fn the_ladder_script_writes_the_store_trains_a_rung_evaluates_every_suite_and_pa
         work.display()
     );
 
-    let runs: Vec<_> = std::fs::read_dir(&work)
-        .unwrap()
-        .map(|entry| entry.unwrap().path())
-        .filter(|path| path.join("checkpoints/step-00000003").is_dir())
-        .collect();
-    assert_eq!(runs.len(), 1, "one trained run: {runs:?}");
-    let run = runs[0].to_str().unwrap().to_owned();
-    for suite in ["spatial", "object", "goal", "long"] {
-        let path = format!("{run}-eval-{suite}/eval.json");
-        let text = std::fs::read_to_string(&path).unwrap_or_else(|err| panic!("{path}: {err}"));
-        let eval: serde_json::Value = serde_json::from_str(&text).unwrap();
-        assert_eq!(eval["kind"], "state_mlp", "{path}");
-        assert_eq!(eval["step"], 3, "{path}");
-        assert_eq!(eval["episodes"].as_array().unwrap().len(), 1, "{path}");
-        assert_eq!(eval["episodes"][0]["suite"], suite, "{path}");
+    let manifest = std::fs::read_to_string(work.join("store/manifest.json")).unwrap();
+    assert!(manifest.contains("--perturbation 0.05"), "SYNTH_ARGS reach synth");
+    for (kind, steps) in [("state_mlp", 3), ("pixel_resnet", 2)] {
+        let runs: Vec<_> = std::fs::read_dir(&work)
+            .unwrap()
+            .map(|entry| entry.unwrap().path())
+            .filter(|path| {
+                let name = path.file_name().unwrap().to_str().unwrap();
+                name.starts_with(kind) && path.join(format!("checkpoints/step-{steps:08}")).is_dir()
+            })
+            .collect();
+        assert_eq!(runs.len(), 1, "one {kind} run of {steps} steps: {runs:?}");
+        let run = runs[0].to_str().unwrap().to_owned();
+        for suite in ["spatial", "object", "goal", "long"] {
+            let path = format!("{run}-eval-{suite}/eval.json");
+            let text =
+                std::fs::read_to_string(&path).unwrap_or_else(|err| panic!("{path}: {err}"));
+            let eval: serde_json::Value = serde_json::from_str(&text).unwrap();
+            assert_eq!(eval["kind"], kind, "{path}");
+            assert_eq!(eval["step"], steps, "{path}");
+            assert_eq!(eval["episodes"].as_array().unwrap().len(), 1, "{path}");
+            assert_eq!(eval["episodes"][0]["suite"], suite, "{path}");
+        }
     }
     let packed = pack_to.join("ladder.tar.gz");
     assert!(packed.metadata().unwrap().len() > 0, "{}", packed.display());

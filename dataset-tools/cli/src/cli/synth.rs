@@ -47,9 +47,9 @@ pub struct SynthArgs {
     /// VGGT-sized projector).
     #[arg(long, value_name = "DIM", num_args = 0..=1, default_missing_value = "2048")]
     geometry_teacher: Option<u32>,
-    /// Execute each command with correlated noise of this standard deviation (a fraction of
-    /// the full-scale action) while recording the command, so the demonstrations show how
-    /// the expert recovers from drift (DART); 0 executes what is recorded.
+    /// Probability per step that the gripper starts a 5-step drift in a random direction
+    /// while the expert's commands are still recorded, so the demonstrations show how the
+    /// expert recovers from a miss (DART); 0 executes what is recorded.
     #[arg(long, default_value_t = 0.0)]
     perturbation: f32,
 }
