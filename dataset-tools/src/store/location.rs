@@ -1,21 +1,94 @@
 //! Where a store lives: an `object_store` backend plus a prefix, with blocking helpers.
 //!
 //! The library is synchronous (the loader's decode threads and the importers are plain
-//! threads), so each call runs the object store's future on one shared Tokio runtime. Local
-//! paths and `file://` URLs always work; `s3://`, `gs://` and `az://` need the crate features
-//! `s3`, `gcs`, `azure` (off by default because of their build cost) and the usual
-//! environment credentials (`AWS_*`, `GOOGLE_*`, `AZURE_*`).
+//! threads), so each call runs the object store's future on one shared Tokio runtime; call
+//! them from plain threads, not from inside another runtime. Local paths and `file://` URLs
+//! always work; `s3://`, `gs://` and `az://` need the crate features `s3`, `gcs`, `azure` (off
+//! by default because of their build cost) and the usual environment credentials (`AWS_*`,
+//! `GOOGLE_*`, `AZURE_*`; an S3-compatible server is reached with `AWS_ENDPOINT` and, over
+//! plain HTTP, `AWS_ALLOW_HTTP=true`).
 
+use std::io::{Read, Write};
 use std::ops::Range;
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
 use object_store::local::LocalFileSystem;
 use object_store::path::Path;
-use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
+use object_store::{ObjectStore, ObjectStoreExt, PutPayload, WriteMultipart};
 use tokio::runtime::Runtime;
 
 use crate::error::{DatasetError, Result};
+
+/// The URL schemes a store location may have, each with the crate feature that opens it
+/// (`None`: every build). A location without `://` is a local path.
+pub const STORE_URL_SCHEMES: &[(&str, Option<&str>)] = &[
+    ("file", None),
+    ("s3", Some("s3")),
+    ("s3a", Some("s3")),
+    ("gs", Some("gcs")),
+    ("az", Some("azure")),
+    ("azure", Some("azure")),
+    ("abfs", Some("azure")),
+    ("abfss", Some("azure")),
+    ("adl", Some("azure")),
+];
+
+/// What is wrong with `url` as a store location, judged from its text alone (no I/O, no build
+/// features), so a service that never opens stores can refuse what no worker could open: a
+/// local path, or a URL of one of [`STORE_URL_SCHEMES`] with a location after the scheme.
+pub fn store_url_problem(url: &str) -> Option<String> {
+    if url.trim().is_empty() {
+        return Some("is empty".into());
+    }
+    let (scheme, rest) = url.split_once("://")?;
+    if !STORE_URL_SCHEMES.iter().any(|(known, _)| *known == scheme) {
+        let expected: Vec<&str> = STORE_URL_SCHEMES.iter().map(|(name, _)| *name).collect();
+        let shown: String = scheme.chars().take(32).collect();
+        return Some(format!(
+            "unknown URL scheme `{shown}`, expected a path or one of {}",
+            expected.join(", ")
+        ));
+    }
+    if rest.trim_matches('/').is_empty() {
+        return Some("URL has no location after the scheme".into());
+    }
+    None
+}
+
+/// Whether `url` names the local filesystem (a plain path or `file://`).
+pub fn is_local_url(url: &str) -> bool {
+    local_path(url).is_some()
+}
+
+/// The local path of a plain path or `file://` URL.
+fn local_path(url: &str) -> Option<PathBuf> {
+    match url.split_once("://") {
+        None => Some(PathBuf::from(url)),
+        Some(("file", rest)) => Some(PathBuf::from(rest)),
+        Some(_) => None,
+    }
+}
+
+/// Why this build cannot open a URL of `scheme`, when a crate feature it lacks is needed.
+fn missing_feature(scheme: &str) -> Option<String> {
+    let feature = STORE_URL_SCHEMES
+        .iter()
+        .find(|(known, _)| *known == scheme)
+        .and_then(|(_, feature)| *feature)?;
+    let built = match feature {
+        "s3" => cfg!(feature = "s3"),
+        "gcs" => cfg!(feature = "gcs"),
+        "azure" => cfg!(feature = "azure"),
+        _ => false,
+    };
+    (!built).then(|| {
+        format!("this build has no {scheme}:// support: rebuild with `--features {feature}`")
+    })
+}
+
+/// Objects up to this size are written in one request; larger files go up in parts of it.
+const PART_BYTES: usize = 16 << 20;
 
 /// A store root: backend, prefix inside it, and the URL it was opened from (for messages).
 #[derive(Clone)]
@@ -54,12 +127,7 @@ impl StoreLocation {
             url: url.to_owned(),
             reason,
         };
-        let local_path = match url.split_once("://") {
-            None => Some(PathBuf::from(url)),
-            Some(("file", rest)) => Some(PathBuf::from(rest)),
-            Some(_) => None,
-        };
-        if let Some(path) = local_path {
+        if let Some(path) = local_path(url) {
             if create {
                 std::fs::create_dir_all(&path).map_err(|source| DatasetError::Io {
                     path: path.clone(),
@@ -82,15 +150,39 @@ impl StoreLocation {
                 local_root: Some(root),
             });
         }
+        if let Some(problem) = store_url_problem(url) {
+            return Err(invalid(problem));
+        }
         let parsed = url::Url::parse(url).map_err(|e| invalid(e.to_string()))?;
+        if let Some(problem) = missing_feature(parsed.scheme()) {
+            return Err(invalid(problem));
+        }
         let (store, prefix) = object_store::parse_url_opts(&parsed, std::env::vars())
-            .map_err(|e| invalid(format!("{e} (cloud stores need the s3/gcs/azure features)")))?;
-        Ok(StoreLocation {
-            url: url.to_owned(),
-            store: Arc::from(store),
+            .map_err(|e| invalid(e.to_string()))?;
+        Ok(Self::with_store(url, Arc::from(store), prefix))
+    }
+
+    /// A location on an already built backend (an in-memory store in tests, a store
+    /// configured in code); `url` names it in messages.
+    pub fn with_store(url: &str, store: Arc<dyn ObjectStore>, prefix: Path) -> StoreLocation {
+        StoreLocation {
+            url: url.trim_end_matches('/').to_owned(),
+            store,
             prefix,
             local_root: None,
-        })
+        }
+    }
+
+    /// The location of `relative` under this one (`<url>/<relative>`), on the same backend.
+    /// A local location's directory is not created.
+    pub fn child(&self, relative: &str) -> StoreLocation {
+        let relative = relative.trim_matches('/');
+        StoreLocation {
+            url: format!("{}/{relative}", self.url.trim_end_matches('/')),
+            store: self.store.clone(),
+            prefix: self.path(relative),
+            local_root: self.local_root.as_ref().map(|root| root.join(relative)),
+        }
     }
 
     /// The URL this location was opened from.
@@ -150,6 +242,90 @@ impl StoreLocation {
         Ok(())
     }
 
+    /// Whether the object exists.
+    pub fn exists(&self, relative: &str) -> Result<bool> {
+        let path = self.path(relative);
+        match runtime().block_on(self.store.head(&path)) {
+            Ok(_) => Ok(true),
+            Err(object_store::Error::NotFound { .. }) => Ok(false),
+            Err(source) => Err(self.store_error(relative, source)),
+        }
+    }
+
+    /// Uploads the local file `source` as the object `relative`: in one request when it is
+    /// small, else as a multipart upload read in parts, so a file of many gigabytes is never
+    /// held in memory. The object appears whole or not at all on every backend.
+    pub fn put_file(&self, relative: &str, source: &std::path::Path) -> Result<()> {
+        let io = |err| DatasetError::Io {
+            path: source.to_path_buf(),
+            source: err,
+        };
+        let mut file = std::fs::File::open(source).map_err(io)?;
+        let size = file.metadata().map_err(io)?.len();
+        if size <= PART_BYTES as u64 {
+            let mut bytes = Vec::with_capacity(size as usize);
+            file.read_to_end(&mut bytes).map_err(io)?;
+            return self.put(relative, bytes);
+        }
+        let path = self.path(relative);
+        let result = runtime().block_on(async {
+            let upload = self.store.put_multipart(&path).await?;
+            let mut writer = WriteMultipart::new_with_chunk_size(upload, PART_BYTES);
+            let mut part = vec![0u8; PART_BYTES];
+            loop {
+                let n = match read_full(&mut file, &mut part) {
+                    Ok(n) => n,
+                    Err(err) => {
+                        // No part of a half-read file may ever become the object.
+                        let _ = writer.abort().await;
+                        return Err(object_store::Error::Generic {
+                            store: "local file",
+                            source: Box::new(err),
+                        });
+                    }
+                };
+                if n == 0 {
+                    break;
+                }
+                writer.wait_for_capacity(4).await?;
+                writer.write(&part[..n]);
+            }
+            writer.finish().await?;
+            Ok(())
+        });
+        result.map_err(|source| self.store_error(relative, source))
+    }
+
+    /// Downloads the object `relative` into the local file `target` (created or truncated),
+    /// in ranges, so a large object is never held in memory. Returns its size; a missing
+    /// object is `NotFound`.
+    pub fn get_to_file(&self, relative: &str, target: &std::path::Path) -> Result<u64> {
+        let path = self.path(relative);
+        let size = match runtime().block_on(self.store.head(&path)) {
+            Ok(meta) => meta.size,
+            Err(object_store::Error::NotFound { .. }) => {
+                return Err(DatasetError::NotFound {
+                    url: format!("{}/{relative}", self.url),
+                });
+            }
+            Err(source) => return Err(self.store_error(relative, source)),
+        };
+        let io = |err| DatasetError::Io {
+            path: target.to_path_buf(),
+            source: err,
+        };
+        let mut file = std::fs::File::create(target).map_err(io)?;
+        let mut offset = 0u64;
+        while offset < size {
+            let end = (offset + PART_BYTES as u64).min(size);
+            let bytes = self.get_range(relative, offset..end)?;
+            file.write_all(&bytes).map_err(io)?;
+            offset = end;
+        }
+        file.sync_all().map_err(io)?;
+        Ok(size)
+    }
+
     /// Deletes one object; a missing object is not an error.
     pub fn delete(&self, relative: &str) -> Result<()> {
         let path = self.path(relative);
@@ -184,6 +360,22 @@ impl StoreLocation {
         Ok(())
     }
 
+    /// The names of the "directories" directly under `relative_prefix` (common prefixes of
+    /// its objects), sorted.
+    pub fn list_dirs(&self, relative_prefix: &str) -> Result<Vec<String>> {
+        let prefix = self.path(relative_prefix);
+        let listing = runtime()
+            .block_on(self.store.list_with_delimiter(Some(&prefix)))
+            .map_err(|source| self.store_error(relative_prefix, source))?;
+        let mut names: Vec<String> = listing
+            .common_prefixes
+            .iter()
+            .filter_map(|path| path.filename().map(str::to_owned))
+            .collect();
+        names.sort();
+        Ok(names)
+    }
+
     fn relative(&self, path: &Path) -> String {
         let parts: Vec<String> = path
             .prefix_match(&self.prefix)
@@ -193,8 +385,22 @@ impl StoreLocation {
     }
 }
 
+/// Reads until `buffer` is full or the file ends; returns the bytes read.
+fn read_full(file: &mut std::fs::File, buffer: &mut [u8]) -> std::io::Result<usize> {
+    let mut filled = 0;
+    while filled < buffer.len() {
+        match file.read(&mut buffer[filled..])? {
+            0 => break,
+            n => filled += n,
+        }
+    }
+    Ok(filled)
+}
+
 #[cfg(test)]
 mod tests {
+    use object_store::memory::InMemory;
+
     use super::*;
 
     #[test]
@@ -209,6 +415,71 @@ mod tests {
         assert_eq!(location.list("a").unwrap(), vec!["a/b/c.bin", "a/d.bin"]);
         location.delete_prefix("a").unwrap();
         assert!(location.list("").unwrap().is_empty());
+    }
+
+    #[test]
+    fn files_go_up_and_come_down_in_parts() {
+        let dir = crate::test_support::temp_dir("location-files");
+        let memory =
+            StoreLocation::with_store("memory://test", Arc::new(InMemory::new()), Path::default());
+        let root = memory.child("runs/a");
+        assert_eq!(root.url(), "memory://test/runs/a");
+        // Larger than one part, so the upload is multipart and the download ranged.
+        let data: Vec<u8> = (0..PART_BYTES + 12_345).map(|i| (i % 251) as u8).collect();
+        let source = dir.join("source.bin");
+        std::fs::write(&source, &data).unwrap();
+        root.put_file("step-1/big.bin", &source).unwrap();
+        std::fs::write(dir.join("small.bin"), b"small").unwrap();
+        root.put_file("step-1/small.bin", &dir.join("small.bin"))
+            .unwrap();
+        assert!(root.exists("step-1/big.bin").unwrap());
+        assert!(!root.exists("step-1/none.bin").unwrap());
+        assert_eq!(memory.list_dirs("runs/a").unwrap(), vec!["step-1"]);
+        let target = dir.join("target.bin");
+        assert_eq!(
+            root.get_to_file("step-1/big.bin", &target).unwrap(),
+            data.len() as u64
+        );
+        assert_eq!(std::fs::read(&target).unwrap(), data);
+        assert_eq!(root.get("step-1/small.bin").unwrap().unwrap(), b"small");
+        let err = root.get_to_file("step-1/none.bin", &target).unwrap_err();
+        assert!(matches!(err, DatasetError::NotFound { .. }), "{err}");
+    }
+
+    #[test]
+    fn store_urls_are_judged_by_their_text() {
+        for ok in [
+            "runs/x",
+            "/abs/path",
+            "file:///tmp/x",
+            "s3://bucket/prefix",
+            "gs://b",
+            "az://c/p",
+        ] {
+            assert_eq!(store_url_problem(ok), None, "{ok}");
+        }
+        assert!(
+            store_url_problem("ftp://host/x")
+                .unwrap()
+                .contains("unknown URL scheme `ftp`")
+        );
+        assert!(store_url_problem("s3://").unwrap().contains("no location"));
+        assert!(store_url_problem("").is_some());
+        assert!(is_local_url("file:///tmp") && is_local_url("rel/dir") && !is_local_url("s3://b"));
+    }
+
+    #[test]
+    fn a_cloud_url_without_its_feature_names_the_feature() {
+        if cfg!(feature = "gcs") {
+            return;
+        }
+        let err = StoreLocation::open("gs://bucket/x", false)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("no gs:// support") && err.contains("--features gcs"),
+            "{err}"
+        );
     }
 
     #[test]
