@@ -10,7 +10,7 @@
 # (12) sets their decoding threads and SETS adds `PATH=VALUE` overrides; MIN_STEPS (1000)
 # bounds a rung's steps from below, STEPS (unset: calibrated to the time) sets them; EPISODES
 # (2000: 50 per task), EVAL_EPISODES (10 per task: 100 a suite), EVAL_TASKS (10 a suite),
-# EVAL_MAX_STEPS (400), CAL_STEPS (40), RESERVE_S
+# EVAL_MAX_STEPS (400), TRAIN_LIMIT_S (a rung's training time, unset: no limit), CAL_STEPS (40), RESERVE_S
 # (time kept for evaluation, 150) and DEVICE (cuda) tune it. Results are packed into
 # PACK_TO/PACK_NAME.tar.gz (ladder) after every stage, so a run cut short keeps what it
 # finished. SYNTH_THREADS (16) writes the store and SYNTH_ARGS adds `sgwam-dataset synth`
@@ -79,8 +79,10 @@ run_rung() {
   steps=$(python3 -c "print(max(${MIN_STEPS:-1000}, int($share / $per_step) // 500 * 500))")
   log "$rung: $per_step s a step with start-up, $steps steps in ${share}s"
   fi
-  "$bin/sgwam-trainer" train --config "examples/ladder/$rung.yaml" --out "$run" \
-    --steps "$steps" "${sets[@]}" --device "$device" >"$run.txt" 2>&1 || log "$rung training failed"
+  # TRAIN_LIMIT_S stops a rung's training after that long; its last checkpoint is evaluated.
+  timeout "${TRAIN_LIMIT_S:-0}" "$bin/sgwam-trainer" train --config "examples/ladder/$rung.yaml" \
+    --out "$run" --steps "$steps" "${sets[@]}" --device "$device" >"$run.txt" 2>&1 \
+    || log "$rung training stopped (exit $?)"
   checkpoint=$(last_checkpoint "$run")
   log "$rung trained: $checkpoint"
   pack
