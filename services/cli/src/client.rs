@@ -16,6 +16,21 @@ pub type JobClient = JobServiceClient<InterceptedService<Channel, TokenIntercept
 /// The sweep API client of `sgwam sweep`.
 pub type SweepClient = SweepServiceClient<InterceptedService<Channel, TokenInterceptor>>;
 
+/// Where the coordinator is when nothing says otherwise.
+pub const DEFAULT_COORDINATOR: &str = "http://127.0.0.1:50051";
+
+/// The coordinator's URL: `--coordinator` (or its alias `--addr`, or `SGWAM_COORDINATOR`, the
+/// worker's names for it), else `SGWAM_ADDR`, else [`DEFAULT_COORDINATOR`].
+pub fn coordinator_url(flag: Option<&str>) -> String {
+    resolve_coordinator(flag, std::env::var("SGWAM_ADDR").ok().as_deref())
+}
+
+fn resolve_coordinator(flag: Option<&str>, addr_variable: Option<&str>) -> String {
+    flag.or(addr_variable.filter(|value| !value.is_empty()))
+        .unwrap_or(DEFAULT_COORDINATOR)
+        .to_string()
+}
+
 /// Largest answer accepted (a GetMetrics answer at 100,000 points a series is large).
 const MAX_DECODED_MESSAGE: usize = 64 * 1024 * 1024;
 
@@ -90,4 +105,20 @@ async fn connect_channel(addr: &str, ca_cert: Option<&Path>) -> anyhow::Result<C
         .connect()
         .await
         .with_context(|| format!("cannot connect to the coordinator at {addr}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_flag_wins_then_sgwam_addr_then_the_default() {
+        assert_eq!(
+            resolve_coordinator(Some("http://a:1"), Some("http://b:2")),
+            "http://a:1"
+        );
+        assert_eq!(resolve_coordinator(None, Some("http://b:2")), "http://b:2");
+        assert_eq!(resolve_coordinator(None, Some("")), DEFAULT_COORDINATOR);
+        assert_eq!(resolve_coordinator(None, None), DEFAULT_COORDINATOR);
+    }
 }

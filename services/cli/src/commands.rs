@@ -1,7 +1,9 @@
-//! The subcommands. Each one is a call or two and a print.
+//! The job subcommands. Each one is a call or two and a print: a table for people, or with
+//! `--json` one document of [`crate::json`].
 
+use std::fmt::Write as _;
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -13,9 +15,11 @@ use sgwam_proto::v1::{
 use crate::client::JobClient;
 use crate::format;
 use crate::job_file::read_job_file;
+use crate::outcome::Outcome;
+use crate::output;
 
 /// `sgwam submit FILE`.
-pub async fn submit(client: &mut JobClient, path: &Path) -> anyhow::Result<()> {
+pub async fn submit(client: &mut JobClient, path: &Path, json: bool) -> anyhow::Result<()> {
     let spec = read_job_file(path)?;
     let response = client
         .submit_job(SubmitJobRequest { spec: Some(spec) })
@@ -25,16 +29,23 @@ pub async fn submit(client: &mut JobClient, path: &Path) -> anyhow::Result<()> {
         .into_inner()
         .job
         .context("the coordinator returned no job")?;
-    println!(
-        "submitted job {} ({})",
+    if json {
+        return output::json(&crate::json::job(&job));
+    }
+    output::text(&format!(
+        "submitted job {} ({})\n",
         job.job_id,
         format::state_name(job.state)
-    );
-    Ok(())
+    ))
 }
 
 /// `sgwam list`.
-pub async fn list(client: &mut JobClient, states: &[String], limit: u32) -> anyhow::Result<()> {
+pub async fn list(
+    client: &mut JobClient,
+    states: &[String],
+    limit: u32,
+    json: bool,
+) -> anyhow::Result<()> {
     let mut wire_states = Vec::new();
     for state in states {
         let name = format!("JOB_STATE_{}", state.to_ascii_uppercase());
@@ -55,25 +66,41 @@ pub async fn list(client: &mut JobClient, states: &[String], limit: u32) -> anyh
         .await
         .map_err(status_error)?
         .into_inner();
-    print!("{}", format::jobs_table(&response.jobs));
-    if !response.next_page_token.is_empty() {
-        println!("(more jobs; raise --limit)");
+    if json {
+        return output::json(&crate::json::job_list(
+            &response.jobs,
+            &response.next_page_token,
+        ));
     }
-    Ok(())
+    let mut text = format::jobs_table(&response.jobs);
+    if !response.next_page_token.is_empty() {
+        text.push_str("(more jobs; raise --limit)\n");
+    }
+    output::text(&text)
 }
 
-/// `sgwam status ID`.
-pub async fn status(client: &mut JobClient, job_id: &str) -> anyhow::Result<()> {
-    let job = get(client, job_id).await?;
-    let spec = job.spec.clone().unwrap_or_default();
-    println!("job        {} ({})", job.job_id, spec.name);
-    println!("state      {}", format::state_name(job.state));
-    if !job.failure_reason.is_empty() {
-        println!("reason     {}", job.failure_reason);
+/// `sgwam get ID` (also `sgwam status ID`).
+pub async fn get(client: &mut JobClient, job_id: &str, json: bool) -> anyhow::Result<()> {
+    let job = fetch(client, job_id).await?;
+    if json {
+        return output::json(&crate::json::job(&job));
     }
-    println!("run        {}", job.run_id);
-    println!("step       {}", format::progress_text(&job));
-    println!(
+    output::text(&job_text(&job))
+}
+
+/// What `sgwam get` prints for people.
+pub fn job_text(job: &Job) -> String {
+    let spec = job.spec.clone().unwrap_or_default();
+    let mut out = String::new();
+    let _ = writeln!(out, "job        {} ({})", job.job_id, spec.name);
+    let _ = writeln!(out, "state      {}", format::state_name(job.state));
+    if !job.failure_reason.is_empty() {
+        let _ = writeln!(out, "reason     {}", job.failure_reason);
+    }
+    let _ = writeln!(out, "run        {}", job.run_id);
+    let _ = writeln!(out, "step       {}", format::progress_text(job));
+    let _ = writeln!(
+        out,
         "workers    {}",
         if job.worker_ids.is_empty() {
             "-".into()
@@ -85,20 +112,22 @@ pub async fn status(client: &mut JobClient, job_id: &str) -> anyhow::Result<()> 
         let mut names: Vec<&String> = progress.latest_metrics.keys().collect();
         names.sort();
         for name in names {
-            println!(
+            let _ = writeln!(
+                out,
                 "  {name:<24} {}",
                 format::number(progress.latest_metrics[name])
             );
         }
     }
     if let Some(evaluation) = &job.evaluation {
-        print!("{}", format::evaluation_text(evaluation));
+        out.push_str(&format::evaluation_text(evaluation));
     }
-    Ok(())
+    out
 }
 
-/// `sgwam watch ID`: a live progress bar until the job ends; fails if the job did not succeed.
-pub async fn watch(client: &mut JobClient, job_id: &str) -> anyhow::Result<()> {
+/// `sgwam watch ID`: a live progress bar until the job ends, then its last line; returns the
+/// job as it ended (its [`Outcome`] is the exit status).
+pub async fn watch(client: &mut JobClient, job_id: &str) -> anyhow::Result<Job> {
     let request = WatchJobRequest {
         job_id: job_id.to_string(),
     };
@@ -136,23 +165,125 @@ pub async fn watch(client: &mut JobClient, job_id: &str) -> anyhow::Result<()> {
     let Some(job) = last else {
         bail!("the watch ended without a job snapshot")
     };
-    let state = JobState::try_from(job.state).unwrap_or(JobState::Unspecified);
-    match state {
-        JobState::Succeeded => {
-            println!(
-                "job {} succeeded at step {}",
-                job.job_id,
-                format::progress_text(&job)
-            );
-            Ok(())
-        }
-        _ => bail!(
-            "job {} ended {}: {}",
-            job.job_id,
-            format::state_name(job.state),
-            job.failure_reason
-        ),
+    let outcome = Outcome::of_job(job.state).unwrap_or(Outcome::Failed);
+    output::text(&ended_text(&job, outcome))?;
+    Ok(job)
+}
+
+/// The line `watch` and `wait` end with: `job 7 succeeded at step 8/8`, `job 7 failed at
+/// step 3/8: <reason>`.
+pub fn ended_text(job: &Job, outcome: Outcome) -> String {
+    let state = match outcome {
+        Outcome::TimedOut => format!("is still {}", format::state_name(job.state)),
+        ended => ended.name().to_string(),
+    };
+    let mut line = format!(
+        "job {} {state} at step {}",
+        job.job_id,
+        format::progress_text(job)
+    );
+    if !job.failure_reason.is_empty() {
+        line.push_str(": ");
+        line.push_str(&job.failure_reason);
     }
+    line.push('\n');
+    line
+}
+
+/// How `sgwam wait` and `sgwam sweep wait` poll.
+#[derive(Debug, Clone)]
+pub struct WaitArgs {
+    /// Give up (status 5) after this long; `None` waits for as long as it takes.
+    pub timeout: Option<Duration>,
+    /// Time between two polls.
+    pub interval: Duration,
+    /// Print the final state as JSON.
+    pub json: bool,
+}
+
+/// How long polling rides out a coordinator that cannot be reached (a restart, a rolling
+/// update) before it gives up.
+const OUTAGE_LIMIT: Duration = Duration::from_secs(60);
+
+/// Calls `fetch` every `args.interval` until `ended` gives the outcome, or `args.timeout`
+/// passes (then the last answer with [`Outcome::TimedOut`]). An `Unavailable` answer is
+/// retried for up to [`OUTAGE_LIMIT`]; any other error ends the wait.
+pub async fn poll<T, F, Fut>(
+    mut fetch: F,
+    ended: impl Fn(&T) -> Option<Outcome>,
+    args: &WaitArgs,
+) -> anyhow::Result<(T, Outcome)>
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Result<T, tonic::Status>>,
+{
+    let started = Instant::now();
+    let mut last: Option<T> = None;
+    let mut unavailable_since: Option<Instant> = None;
+    loop {
+        match fetch().await {
+            Ok(current) => {
+                unavailable_since = None;
+                if let Some(outcome) = ended(&current) {
+                    return Ok((current, outcome));
+                }
+                last = Some(current);
+            }
+            Err(status) if status.code() == tonic::Code::Unavailable => {
+                let since = *unavailable_since.get_or_insert_with(Instant::now);
+                if since.elapsed() > OUTAGE_LIMIT {
+                    return Err(status_error(status).context(format!(
+                        "the coordinator was unreachable for {} s",
+                        OUTAGE_LIMIT.as_secs()
+                    )));
+                }
+            }
+            Err(status) => return Err(status_error(status)),
+        }
+        if let Some(timeout) = args.timeout
+            && started.elapsed() >= timeout
+        {
+            let Some(last) = last else {
+                bail!(
+                    "the coordinator could not be reached within the timeout of {} s",
+                    timeout.as_secs_f64()
+                );
+            };
+            return Ok((last, Outcome::TimedOut));
+        }
+        let mut pause = args.interval;
+        if let Some(timeout) = args.timeout {
+            pause = pause.min(timeout.saturating_sub(started.elapsed()));
+        }
+        tokio::time::sleep(pause).await;
+    }
+}
+
+/// `sgwam wait ID`: polls the job until it ends (or `--timeout`), prints it as it ended and
+/// returns how, which is the exit status.
+pub async fn wait(
+    client: &mut JobClient,
+    job_id: &str,
+    args: &WaitArgs,
+) -> anyhow::Result<Outcome> {
+    let client = client.clone();
+    let fetch = || {
+        let mut client = client.clone();
+        let request = GetJobRequest {
+            job_id: job_id.to_string(),
+        };
+        async move {
+            let job = client.get_job(request).await?.into_inner().job;
+            job.ok_or_else(|| tonic::Status::internal("the coordinator returned no job"))
+        }
+    };
+    let (job, outcome) = poll(fetch, |job: &Job| Outcome::of_job(job.state), args).await?;
+    if args.json {
+        output::json(&crate::json::job(&job))?;
+    } else {
+        output::text(&ended_text(&job, outcome))?;
+    }
+    Ok(outcome)
 }
 
 /// What `sgwam metrics` asks for.
@@ -164,6 +295,8 @@ pub struct MetricsArgs {
     pub names: Vec<String>,
     /// Print every point as CSV instead of a summary table.
     pub csv: bool,
+    /// Print the series as JSON.
+    pub json: bool,
     /// Point budget per series.
     pub max_points: u32,
     /// One run only.
@@ -175,7 +308,7 @@ pub struct MetricsArgs {
 /// `sgwam metrics ID`.
 pub async fn metrics(client: &mut JobClient, args: MetricsArgs) -> anyhow::Result<()> {
     let request = GetMetricsRequest {
-        job_id: args.job_id,
+        job_id: args.job_id.clone(),
         names: args.names,
         run_id: args.run_id,
         since_step: args.since_step,
@@ -188,16 +321,17 @@ pub async fn metrics(client: &mut JobClient, args: MetricsArgs) -> anyhow::Resul
         .map_err(status_error)?
         .into_inner()
         .series;
-    if args.csv {
-        print!("{}", format::series_csv(&series));
+    if args.json {
+        output::json(&crate::json::metrics(&args.job_id, &series))
+    } else if args.csv {
+        output::text(&format::series_csv(&series))
     } else {
-        print!("{}", format::series_table(&series));
+        output::text(&format::series_table(&series))
     }
-    Ok(())
 }
 
 /// `sgwam checkpoints ID`.
-pub async fn checkpoints(client: &mut JobClient, job_id: &str) -> anyhow::Result<()> {
+pub async fn checkpoints(client: &mut JobClient, job_id: &str, json: bool) -> anyhow::Result<()> {
     let request = ListCheckpointsRequest {
         job_id: job_id.to_string(),
         run_id: None,
@@ -207,12 +341,19 @@ pub async fn checkpoints(client: &mut JobClient, job_id: &str) -> anyhow::Result
         .await
         .map_err(status_error)?
         .into_inner();
-    print!("{}", format::checkpoints_table(&response.checkpoints));
-    Ok(())
+    if json {
+        return output::json(&crate::json::checkpoints(job_id, &response.checkpoints));
+    }
+    output::text(&format::checkpoints_table(&response.checkpoints))
 }
 
 /// `sgwam cancel ID`.
-pub async fn cancel(client: &mut JobClient, job_id: &str, reason: &str) -> anyhow::Result<()> {
+pub async fn cancel(
+    client: &mut JobClient,
+    job_id: &str,
+    reason: &str,
+    json: bool,
+) -> anyhow::Result<()> {
     let request = CancelJobRequest {
         job_id: job_id.to_string(),
         reason: reason.to_string(),
@@ -224,11 +365,18 @@ pub async fn cancel(client: &mut JobClient, job_id: &str, reason: &str) -> anyho
         .into_inner()
         .job
         .context("no job returned")?;
-    println!("job {} is {}", job.job_id, format::state_name(job.state));
-    Ok(())
+    if json {
+        return output::json(&crate::json::job(&job));
+    }
+    output::text(&format!(
+        "job {} is {}\n",
+        job.job_id,
+        format::state_name(job.state)
+    ))
 }
 
-async fn get(client: &mut JobClient, job_id: &str) -> anyhow::Result<Job> {
+/// The job `job_id` now.
+pub async fn fetch(client: &mut JobClient, job_id: &str) -> anyhow::Result<Job> {
     let response = client
         .get_job(GetJobRequest {
             job_id: job_id.to_string(),

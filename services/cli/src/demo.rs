@@ -1,18 +1,16 @@
 //! `sgwam demo`: the README's main job on embedded defaults. It writes a small synthetic store
 //! and its teacher-feature cache from a random-weight VGGT teacher (see `demo_teacher`),
-//! starts a coordinator (SQLite job store, local object store under the demo directory) and N
-//! CPU workers as child processes on loopback, submits a job that trains the small SG-WAM on
-//! the store with data parallelism over the workers, follows it with a progress bar, then
-//! saves the loss curves as CSV and prints where they and the checkpoints are.
+//! starts a [`LocalCluster`] (SQLite job store, local object store under the demo directory,
+//! N CPU workers) on loopback, submits a job that trains the small SG-WAM on the store with
+//! data parallelism over the workers, follows it with a progress bar, then saves the loss
+//! curves as CSV and prints where they and the checkpoints are.
 //!
 //! The coordinator and workers are the real binaries (next to this one), so the demo crosses
 //! every process and network boundary a cluster run crosses; the CLI itself stays free of
 //! libtorch.
 
 use std::io::Write;
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -21,8 +19,12 @@ use sgwam_proto::v1::{
     TrainingConfig,
 };
 
-use crate::client::{JobClient, connect};
+use crate::client::JobClient;
 use crate::commands::{self, status_error};
+use crate::local_cluster::{
+    ClusterSpec, CoordinatorOptions, LocalCluster, WorkerOptions, binary_in, current_bin_dir,
+};
+use crate::outcome::Outcome;
 
 /// What `sgwam demo` runs.
 #[derive(Debug, Clone)]
@@ -32,18 +34,6 @@ pub struct DemoArgs {
     pub workers: u32,
     pub steps: u64,
     pub batch_size: u32,
-}
-
-/// Child processes that are killed when the demo ends, however it ends.
-struct Children(Vec<(String, Child)>);
-
-impl Drop for Children {
-    fn drop(&mut self) {
-        for (_, child) in &mut self.0 {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-    }
 }
 
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
@@ -58,55 +48,34 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         std::process::id(),
         Instant::now().elapsed().as_nanos()
     );
-    let grpc = format!("127.0.0.1:{}", free_port()?);
-    let http = format!("127.0.0.1:{}", free_port()?);
-    let address = format!("http://{grpc}");
-    let checkpoints = dir.join("checkpoints");
-
-    let data = crate::demo_teacher::prepare(&dir, &sibling_binary("sgwam-dataset")?)?;
-    let mut children = Children(Vec::new());
-    let coordinator = Command::new(sibling_binary("sgwam-coordinator")?)
-        .args(["--grpc-addr", &grpc, "--http-addr", &http])
-        .arg("--database-url")
-        .arg(format!(
-            "sqlite://{}?mode=rwc",
-            dir.join("jobs.db").display()
-        ))
-        .arg("--output-root")
-        .arg(&checkpoints)
-        .env("SGWAM_AUTH_TOKEN", &token)
-        .stdout(log_file(&dir, "coordinator.log")?)
-        .stderr(log_file(&dir, "coordinator.log")?)
-        .spawn()
-        .context("starting sgwam-coordinator")?;
-    children.0.push(("coordinator".into(), coordinator));
+    let bin_dir = current_bin_dir()?;
+    let data = crate::demo_teacher::prepare(&dir, &binary_in(&bin_dir, "sgwam-dataset")?)?;
+    let mut cluster = LocalCluster::start(ClusterSpec {
+        bin_dir,
+        dir: dir.clone(),
+        token,
+        output_root: Some(dir.join("checkpoints")),
+        coordinator: CoordinatorOptions {
+            http: true,
+            ..CoordinatorOptions::default()
+        },
+    })?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as u32;
-    let threads = (cores / args.workers).max(1);
-    for rank in 0..args.workers {
-        let worker = Command::new(sibling_binary("sgwam-worker")?)
-            .args([
-                "--coordinator",
-                &address,
-                "--device",
-                "cpu",
-                "--threads",
-                &threads.to_string(),
-            ])
-            .env("SGWAM_AUTH_TOKEN", &token)
-            .stdout(log_file(&dir, &format!("worker-{rank}.log"))?)
-            .stderr(log_file(&dir, &format!("worker-{rank}.log"))?)
-            .spawn()
-            .context("starting sgwam-worker")?;
-        children.0.push((format!("worker {rank}"), worker));
-    }
+    let workers = WorkerOptions {
+        device: "cpu".into(),
+        threads: (cores / args.workers).max(1),
+    };
+    cluster.start_workers(args.workers as usize, &workers)?;
     println!(
-        "demo: coordinator on {grpc} (SQLite at {}), {} CPU workers; logs in {}",
-        dir.join("jobs.db").display(),
+        "demo: coordinator on {} (SQLite at {}, dashboard {}), {} CPU workers; logs in {}",
+        cluster.grpc_url(),
+        cluster.database().display(),
+        cluster.http_url().unwrap_or_default(),
         args.workers,
         dir.display()
     );
 
-    let mut client = connect_when_up(&address, &token, &mut children).await?;
+    let mut client = cluster.jobs(Duration::from_secs(60)).await?;
     let mut spec = demo_spec(&args);
     spec.dataset_url = data.store_url.clone();
     spec.teacher_cache_url = data.teacher_cache_url.clone();
@@ -127,6 +96,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         args.batch_size
     );
     let watched = commands::watch(&mut client, &job.job_id).await;
+    cluster.check_running()?;
     let curves = save_curves(&mut client, &job.job_id, &dir.join("metrics.csv")).await?;
     let saved = client
         .list_checkpoints(ListCheckpointsRequest {
@@ -137,7 +107,15 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         .map_err(status_error)?
         .into_inner()
         .checkpoints;
-    watched?;
+    let ended = watched?;
+    if Outcome::of_job(ended.state) != Some(Outcome::Succeeded) {
+        bail!(
+            "the demo job ended {}: {} (logs in {})",
+            crate::format::state_name(ended.state),
+            ended.failure_reason,
+            dir.display()
+        );
+    }
     println!(
         "loss curves ({curves} series): {}",
         dir.join("metrics.csv").display()
@@ -200,32 +178,10 @@ async fn save_curves(client: &mut JobClient, job_id: &str, path: &Path) -> anyho
     Ok(series.len())
 }
 
-async fn connect_when_up(
-    address: &str,
-    token: &str,
-    children: &mut Children,
-) -> anyhow::Result<JobClient> {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        if let Ok(client) = connect(address, Some(token), None).await {
-            return Ok(client);
-        }
-        for (name, child) in &mut children.0 {
-            if let Some(status) = child.try_wait()? {
-                bail!("{name} exited with {status} during start-up (see its log)");
-            }
-        }
-        if Instant::now() > deadline {
-            bail!("the coordinator did not come up within 60 s");
-        }
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-}
-
 /// Runs `sgwam-policy <command> <args>` (next to this binary) in the foreground and fails
 /// with its exit status: `sgwam serve` and `sgwam eval` without linking libtorch here.
 pub fn run_policy_tool(command: &str, args: &[String]) -> anyhow::Result<()> {
-    let status = std::process::Command::new(sibling_binary("sgwam-policy")?)
+    let status = std::process::Command::new(binary_in(&current_bin_dir()?, "sgwam-policy")?)
         .arg(command)
         .args(args)
         .status()
@@ -234,32 +190,4 @@ pub fn run_policy_tool(command: &str, args: &[String]) -> anyhow::Result<()> {
         bail!("sgwam-policy {command} failed ({status})");
     }
     Ok(())
-}
-
-/// A binary of this workspace, next to the running `sgwam`.
-fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
-    let exe = std::env::current_exe()?;
-    let path = exe
-        .parent()
-        .context("the executable has a folder")?
-        .join(name);
-    if !path.exists() {
-        bail!(
-            "{} not found: build the workspace first (cargo build --workspace)",
-            path.display()
-        );
-    }
-    Ok(path)
-}
-
-fn log_file(dir: &Path, name: &str) -> anyhow::Result<Stdio> {
-    let file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(dir.join(name))?;
-    Ok(Stdio::from(file))
-}
-
-fn free_port() -> anyhow::Result<u16> {
-    Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }

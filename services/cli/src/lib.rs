@@ -1,9 +1,11 @@
-//! `sgwam`, a thin gRPC client of the job API: submit, list, status, watch, metrics,
-//! checkpoints and cancel, and of the sweep API (`sgwam sweep submit|show|export|list|cancel`). Everything it shows comes from the coordinator; the only logic
-//! here is reading job files and formatting answers.
+//! `sgwam`, a thin gRPC client of the job API (submit, list, get, watch, wait, metrics,
+//! checkpoints, cancel) and of the sweep API (`sgwam sweep submit|show|wait|export|list|
+//! cancel`). Everything it shows comes from the coordinator; the logic here is reading job
+//! files, formatting answers for people ([`format`], [`sweep_format`]) or programs
+//! ([`json`], `--json`), and the exit statuses of the waits ([`outcome`]).
 //!
-//! `sgwam demo` (a coordinator and two workers on embedded defaults) needs the worker crate
-//! and is added next to it; the [`demo`] module is its reserved place.
+//! [`demo`] runs `sgwam demo` on a [`local_cluster`]: the real coordinator and worker binaries
+//! on loopback, the launcher the workspace tests use too.
 
 pub mod client;
 pub mod commands;
@@ -11,6 +13,10 @@ pub mod demo;
 pub mod demo_teacher;
 pub mod format;
 pub mod job_file;
+pub mod json;
+pub mod local_cluster;
+pub mod outcome;
+pub mod output;
 pub mod sweep_commands;
 pub mod sweep_file;
 pub mod sweep_format;

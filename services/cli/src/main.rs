@@ -2,27 +2,26 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Duration;
 
-use clap::{Parser, Subcommand};
-use sgwam_cli::client::{connect, connect_sweeps};
-use sgwam_cli::commands::{self, MetricsArgs};
+use clap::{Args, Parser, Subcommand};
+use sgwam_cli::client::{connect, connect_sweeps, coordinator_url};
+use sgwam_cli::commands::{self, MetricsArgs, WaitArgs};
+use sgwam_cli::outcome::{EXIT_CODES_HELP, EXIT_ERROR, Outcome};
 use sgwam_cli::sweep_commands;
 
 #[derive(Debug, Parser)]
 #[command(
     name = "sgwam",
     version,
-    about = "Submit, watch and inspect SG-WAM training jobs"
+    about = "Submit, watch and inspect SG-WAM training jobs",
+    after_help = EXIT_CODES_HELP
 )]
 struct Cli {
-    /// Coordinator address.
-    #[arg(
-        long,
-        global = true,
-        env = "SGWAM_ADDR",
-        default_value = "http://127.0.0.1:50051"
-    )]
-    addr: String,
+    /// The coordinator's gRPC URL, as the worker names it [default: http://127.0.0.1:50051;
+    /// SGWAM_ADDR is read too].
+    #[arg(long, visible_alias = "addr", global = true, env = "SGWAM_COORDINATOR")]
+    coordinator: Option<String>,
     /// Bearer token of the coordinator.
     #[arg(long, global = true, env = "SGWAM_AUTH_TOKEN", hide_env_values = true)]
     token: Option<String>,
@@ -33,12 +32,52 @@ struct Cli {
     command: Command,
 }
 
+/// `--json`, on every command that prints state.
+#[derive(Debug, Clone, Copy, Args)]
+struct JsonFlag {
+    /// Print one JSON document (docs/cli.md lists its fields) instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// How `wait` and `sweep wait` poll.
+#[derive(Debug, Clone, Args)]
+struct WaitFlags {
+    /// Give up after this many seconds (exit status 5, the state as it is printed).
+    #[arg(long, value_name = "SECONDS")]
+    timeout: Option<f64>,
+    /// Seconds between two polls.
+    #[arg(long, value_name = "SECONDS", default_value_t = 1.0)]
+    interval: f64,
+    #[command(flatten)]
+    output: JsonFlag,
+}
+
+impl WaitFlags {
+    fn resolve(&self) -> anyhow::Result<WaitArgs> {
+        let seconds = |name: &str, value: f64| {
+            Duration::try_from_secs_f64(value)
+                .map_err(|_| anyhow::anyhow!("--{name}: `{value}` is not a number of seconds"))
+        };
+        Ok(WaitArgs {
+            timeout: self
+                .timeout
+                .map(|value| seconds("timeout", value))
+                .transpose()?,
+            interval: seconds("interval", self.interval)?,
+            json: self.output.json,
+        })
+    }
+}
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Submit a job file (YAML; keys are the JobSpec proto field names).
     Submit {
         /// The job file.
         file: PathBuf,
+        #[command(flatten)]
+        output: JsonFlag,
     },
     /// List jobs, newest first.
     List {
@@ -48,16 +87,29 @@ enum Command {
         /// At most this many.
         #[arg(long, default_value_t = 50)]
         limit: u32,
+        #[command(flatten)]
+        output: JsonFlag,
     },
-    /// Show one job.
-    Status {
+    /// Show one job: state, step, workers, latest metrics, evaluation.
+    #[command(visible_alias = "status")]
+    Get {
         /// Job id.
         id: String,
+        #[command(flatten)]
+        output: JsonFlag,
     },
-    /// Follow a job with a live progress bar until it ends.
+    /// Follow a job with a live progress bar until it ends; the exit status is how it ended.
     Watch {
         /// Job id.
         id: String,
+    },
+    /// Wait for a job to end, then print it; the exit status is how it ended (0 succeeded,
+    /// 3 failed, 4 cancelled, 5 timed out).
+    Wait {
+        /// Job id.
+        id: String,
+        #[command(flatten)]
+        flags: WaitFlags,
     },
     /// Show a job's metric series (a summary table, or every point with --csv).
     Metrics {
@@ -67,7 +119,7 @@ enum Command {
         #[arg(long, value_delimiter = ',')]
         names: Vec<String>,
         /// Print every point as CSV.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "json")]
         csv: bool,
         /// Point budget per series (min/max-preserving downsampling above it).
         #[arg(long, default_value_t = 1000)]
@@ -78,11 +130,15 @@ enum Command {
         /// Only steps after this one.
         #[arg(long)]
         since_step: Option<u64>,
+        #[command(flatten)]
+        output: JsonFlag,
     },
     /// List a job's checkpoints.
     Checkpoints {
         /// Job id.
         id: String,
+        #[command(flatten)]
+        output: JsonFlag,
     },
     /// The main job on embedded defaults: a coordinator and CPU workers on loopback train the
     /// small SG-WAM on a synthetic store, with a random-weight VGGT teacher's cached features
@@ -108,6 +164,8 @@ enum Command {
         /// Why (recorded on the job).
         #[arg(long, default_value = "")]
         reason: String,
+        #[command(flatten)]
+        output: JsonFlag,
     },
     /// Serve a checkpoint's deployed policy over gRPC (PolicyService): runs
     /// `sgwam-policy serve`, which links libtorch (this client does not). `sgwam serve
@@ -139,11 +197,24 @@ enum SweepCommand {
     Submit {
         /// The sweep file (examples/sweeps/*.yaml).
         file: PathBuf,
+        #[command(flatten)]
+        output: JsonFlag,
     },
     /// Show a sweep: one row per trial with its values, state, rank and metrics.
+    #[command(visible_alias = "get")]
     Show {
         /// Sweep id.
         id: String,
+        #[command(flatten)]
+        output: JsonFlag,
+    },
+    /// Wait for a sweep to end, then show it; the exit status is how it ended (0 completed,
+    /// 3 completed with a failed trial, 4 cancelled, 5 timed out).
+    Wait {
+        /// Sweep id.
+        id: String,
+        #[command(flatten)]
+        flags: WaitFlags,
     },
     /// Print a sweep's trials as CSV (every swept value and every final metric).
     Export {
@@ -155,6 +226,8 @@ enum SweepCommand {
         /// At most this many.
         #[arg(long, default_value_t = 20)]
         limit: u32,
+        #[command(flatten)]
+        output: JsonFlag,
     },
     /// Cancel a sweep: its running trials are cancelled, the rest never start.
     Cancel {
@@ -163,25 +236,32 @@ enum SweepCommand {
         /// Why (recorded on the sweep and its trials).
         #[arg(long, default_value = "")]
         reason: String,
+        #[command(flatten)]
+        output: JsonFlag,
     },
 }
 
 #[tokio::main]
 async fn main() -> ExitCode {
+    sgwam_cli_support::exit_quietly_on_closed_stdout();
     let cli = Cli::parse();
     match run(cli).await {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
+        // The reader of standard output went away (`sgwam list | head`): not a failure.
+        Err(error) if sgwam_cli_support::is_broken_pipe(&*error) => ExitCode::SUCCESS,
         Err(error) => {
             eprintln!("error: {error:#}");
-            ExitCode::FAILURE
+            ExitCode::from(EXIT_ERROR)
         }
     }
 }
 
-async fn run(cli: Cli) -> anyhow::Result<()> {
+/// Runs the command; `Ok` holds the exit status (an [`Outcome`]'s for the waits).
+async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    let done = |result: anyhow::Result<()>| result.map(|()| ExitCode::SUCCESS);
     match &cli.command {
-        Command::Serve { args } => return sgwam_cli::demo::run_policy_tool("serve", args),
-        Command::Eval { args } => return sgwam_cli::demo::run_policy_tool("eval", args),
+        Command::Serve { args } => return done(sgwam_cli::demo::run_policy_tool("serve", args)),
+        Command::Eval { args } => return done(sgwam_cli::demo::run_policy_tool("eval", args)),
         _ => {}
     }
     if let Command::Demo {
@@ -191,33 +271,60 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         batch_size,
     } = cli.command
     {
-        return sgwam_cli::demo::run(sgwam_cli::demo::DemoArgs {
+        let args = sgwam_cli::demo::DemoArgs {
             dir,
             workers,
             steps,
             batch_size,
-        })
-        .await;
+        };
+        return done(sgwam_cli::demo::run(args).await);
     }
+    let address = coordinator_url(cli.coordinator.as_deref());
+    let token = cli.token.as_deref();
+    let ca_cert = cli.ca_cert.as_deref();
     if let Command::Sweep { command } = cli.command {
-        let mut client =
-            connect_sweeps(&cli.addr, cli.token.as_deref(), cli.ca_cert.as_deref()).await?;
+        let mut client = connect_sweeps(&address, token, ca_cert).await?;
         return match command {
-            SweepCommand::Submit { file } => sweep_commands::submit(&mut client, &file).await,
-            SweepCommand::Show { id } => sweep_commands::show(&mut client, &id).await,
-            SweepCommand::Export { id } => sweep_commands::export(&mut client, &id).await,
-            SweepCommand::List { limit } => sweep_commands::list(&mut client, limit).await,
-            SweepCommand::Cancel { id, reason } => {
-                sweep_commands::cancel(&mut client, &id, &reason).await
+            SweepCommand::Submit { file, output } => {
+                done(sweep_commands::submit(&mut client, &file, output.json).await)
+            }
+            SweepCommand::Show { id, output } => {
+                done(sweep_commands::show(&mut client, &id, output.json).await)
+            }
+            SweepCommand::Wait { id, flags } => {
+                let outcome = sweep_commands::wait(&mut client, &id, &flags.resolve()?).await?;
+                Ok(outcome.exit_code())
+            }
+            SweepCommand::Export { id } => done(sweep_commands::export(&mut client, &id).await),
+            SweepCommand::List { limit, output } => {
+                done(sweep_commands::list(&mut client, limit, output.json).await)
+            }
+            SweepCommand::Cancel { id, reason, output } => {
+                done(sweep_commands::cancel(&mut client, &id, &reason, output.json).await)
             }
         };
     }
-    let mut client = connect(&cli.addr, cli.token.as_deref(), cli.ca_cert.as_deref()).await?;
+    let mut client = connect(&address, token, ca_cert).await?;
     match cli.command {
-        Command::Submit { file } => commands::submit(&mut client, &file).await,
-        Command::List { states, limit } => commands::list(&mut client, &states, limit).await,
-        Command::Status { id } => commands::status(&mut client, &id).await,
-        Command::Watch { id } => commands::watch(&mut client, &id).await,
+        Command::Submit { file, output } => {
+            done(commands::submit(&mut client, &file, output.json).await)
+        }
+        Command::List {
+            states,
+            limit,
+            output,
+        } => done(commands::list(&mut client, &states, limit, output.json).await),
+        Command::Get { id, output } => done(commands::get(&mut client, &id, output.json).await),
+        Command::Watch { id } => {
+            let job = commands::watch(&mut client, &id).await?;
+            Ok(Outcome::of_job(job.state)
+                .unwrap_or(Outcome::Failed)
+                .exit_code())
+        }
+        Command::Wait { id, flags } => {
+            let outcome = commands::wait(&mut client, &id, &flags.resolve()?).await?;
+            Ok(outcome.exit_code())
+        }
         Command::Metrics {
             id,
             names,
@@ -225,19 +332,25 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             max_points,
             run,
             since_step,
+            output,
         } => {
             let args = MetricsArgs {
                 job_id: id,
                 names,
                 csv,
+                json: output.json,
                 max_points,
                 run_id: run,
                 since_step,
             };
-            commands::metrics(&mut client, args).await
+            done(commands::metrics(&mut client, args).await)
         }
-        Command::Checkpoints { id } => commands::checkpoints(&mut client, &id).await,
-        Command::Cancel { id, reason } => commands::cancel(&mut client, &id, &reason).await,
+        Command::Checkpoints { id, output } => {
+            done(commands::checkpoints(&mut client, &id, output.json).await)
+        }
+        Command::Cancel { id, reason, output } => {
+            done(commands::cancel(&mut client, &id, &reason, output.json).await)
+        }
         Command::Demo { .. }
         | Command::Sweep { .. }
         | Command::Serve { .. }

@@ -66,7 +66,7 @@ pub fn value_cell(text: &str) -> String {
 }
 
 /// Ranks by best objective (1 = best; trials without one have no rank).
-fn ranks(trials: &[SweepTrial], maximize: bool) -> Vec<Option<usize>> {
+pub fn ranks(trials: &[SweepTrial], maximize: bool) -> Vec<Option<usize>> {
     let mut scored: Vec<(usize, f64)> = trials
         .iter()
         .enumerate()
