@@ -10,7 +10,7 @@
 # (12) sets their decoding threads and SETS adds `PATH=VALUE` overrides; MIN_STEPS (1000)
 # bounds a rung's steps from below, STEPS (unset: calibrated to the time) sets them; EPISODES
 # (2000: 50 per task), EVAL_EPISODES (10 per task: 100 a suite), EVAL_TASKS (10 a suite),
-# EVAL_MAX_STEPS (400), TRAIN_LIMIT_S (a rung's training time, unset: no limit), CAL_STEPS (40), RESERVE_S
+# EVAL_MAX_STEPS (400), PACK_WEIGHTS (1: also pack each rung's last checkpoint), TRAIN_LIMIT_S (a rung's training time, unset: no limit), CAL_STEPS (40), RESERVE_S
 # (time kept for evaluation, 150) and DEVICE (cuda) tune it. Results are packed into
 # PACK_TO/PACK_NAME.tar.gz (ladder) after every stage, so a run cut short keeps what it
 # finished. SYNTH_THREADS (16) writes the store and SYNTH_ARGS adds `sgwam-dataset synth`
@@ -86,6 +86,11 @@ run_rung() {
   checkpoint=$(last_checkpoint "$run")
   log "$rung trained: $checkpoint"
   pack
+  # PACK_WEIGHTS=1 also packs the last checkpoint with its weights and the store's manifest
+  # (its action statistics), enough to evaluate it elsewhere.
+  if [ "${PACK_WEIGHTS:-0}" = 1 ] && [ -n "$checkpoint" ] && [ -n "${PACK_TO:-}" ]; then
+    tar -czf "$PACK_TO/weights-$rung.tar.gz" "$checkpoint" "$run/config.yaml" "$work/store/manifest.json"
+  fi
   [ -n "$checkpoint" ] || return 0
   # One evaluator a suite, side by side: the simulator runs on the CPU.
   for suite in spatial object goal long; do

@@ -126,7 +126,10 @@ fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_
     );
 
     let manifest = std::fs::read_to_string(work.join("store/manifest.json")).unwrap();
-    assert!(manifest.contains("--perturbation 0.05"), "SYNTH_ARGS reach synth");
+    assert!(
+        manifest.contains("--perturbation 0.05"),
+        "SYNTH_ARGS reach synth"
+    );
     for (kind, steps) in [("state_mlp", 3), ("pixel_resnet", 2)] {
         let runs: Vec<_> = std::fs::read_dir(&work)
             .unwrap()
@@ -140,8 +143,7 @@ fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_
         let run = runs[0].to_str().unwrap().to_owned();
         for suite in ["spatial", "object", "goal", "long"] {
             let path = format!("{run}-eval-{suite}/eval.json");
-            let text =
-                std::fs::read_to_string(&path).unwrap_or_else(|err| panic!("{path}: {err}"));
+            let text = std::fs::read_to_string(&path).unwrap_or_else(|err| panic!("{path}: {err}"));
             let eval: serde_json::Value = serde_json::from_str(&text).unwrap();
             assert_eq!(eval["kind"], kind, "{path}");
             assert_eq!(eval["step"], steps, "{path}");

@@ -122,28 +122,72 @@ pub fn preprocess_image(
     image: &RgbImage,
     config: &ImageProcessorConfig,
 ) -> Result<(Tensor, GridThw), String> {
+    let (mut patches, grid) = preprocess_same_size(&[image], config)?;
+    Ok((patches.remove(0), grid))
+}
+
+/// [`preprocess_image`] of every image, in order. Images of one size go through resize,
+/// normalisation and patchify as one batched tensor: one kernel call a stage that libtorch
+/// spreads over its threads, instead of a few small calls an image (a batch of SG-WAM's
+/// current and future views is 4 images a sample).
+pub fn preprocess_images(
+    images: &[&RgbImage],
+    config: &ImageProcessorConfig,
+) -> Result<Vec<(Tensor, GridThw)>, (usize, String)> {
+    let mut out: Vec<Option<(Tensor, GridThw)>> = (0..images.len()).map(|_| None).collect();
+    let mut sizes: Vec<(i64, i64)> = images.iter().map(|i| (i.height, i.width)).collect();
+    sizes.sort_unstable();
+    sizes.dedup();
+    for size in sizes {
+        let members: Vec<usize> = (0..images.len())
+            .filter(|&i| (images[i].height, images[i].width) == size)
+            .collect();
+        let group: Vec<&RgbImage> = members.iter().map(|&i| images[i]).collect();
+        let (patches, grid) =
+            preprocess_same_size(&group, config).map_err(|message| (members[0], message))?;
+        for (index, patches) in members.into_iter().zip(patches) {
+            out[index] = Some((patches, grid));
+        }
+    }
+    Ok(out
+        .into_iter()
+        .map(|o| o.expect("every image is in a size group"))
+        .collect())
+}
+
+/// Images of one size: per image, `[h·w, C·T_p·p·p]` patches, and their common grid.
+fn preprocess_same_size(
+    images: &[&RgbImage],
+    config: &ImageProcessorConfig,
+) -> Result<(Vec<Tensor>, GridThw), String> {
+    let (source_height, source_width) = (images[0].height, images[0].width);
     let factor = config.patch_size * config.merge_size;
     let (height, width) = smart_resize(
-        image.height,
-        image.width,
+        source_height,
+        source_width,
         factor,
         config.min_pixels,
         config.max_pixels,
     )?;
-    let mut pixels = image.to_tensor();
-    if (height, width) != (image.height, image.width) {
-        // torchvision resizes uint8 with the native antialiased bicubic kernel on CPU.
+    let stacked: Vec<Tensor> = images.iter().map(|image| image.to_tensor()).collect();
+    let mut pixels = Tensor::cat(&stacked, 0);
+    if (height, width) != (source_height, source_width) {
+        // torchvision resizes uint8 with the native antialiased bicubic kernel on CPU; it
+        // treats every image of the batch on its own.
         pixels = pixels.internal_upsample_bicubic2d_aa([height, width], false, None, None);
     }
     let mean =
         Tensor::from_slice(&config.image_mean.map(|m| (m * 255.0) as f32)).view([1, 3, 1, 1]);
     let std = Tensor::from_slice(&config.image_std.map(|s| (s * 255.0) as f32)).view([1, 3, 1, 1]);
     let normalized = (pixels.to_kind(Kind::Float) - mean) / std;
-    Ok(patchify(&normalized, config))
+    let (patches, grid) = patchify(&normalized, config);
+    let per_image = grid[1] * grid[2];
+    Ok((patches.split(per_image, 0), grid))
 }
 
-/// `[1, C, H, W]` -> `[gh·gw, C·T_p·p·p]`, patches grouped by merge window, each still frame
-/// repeated `temporal_patch_size` times, features ordered (C, T_p, p_h, p_w).
+/// `[N, C, H, W]` -> `[N·gh·gw, C·T_p·p·p]`, image after image, each image's patches
+/// grouped by merge window, each still frame repeated `temporal_patch_size` times, features
+/// ordered (C, T_p, p_h, p_w).
 fn patchify(images: &Tensor, config: &ImageProcessorConfig) -> (Tensor, GridThw) {
     let (p, m, tp) = (
         config.patch_size,
@@ -151,14 +195,14 @@ fn patchify(images: &Tensor, config: &ImageProcessorConfig) -> (Tensor, GridThw)
         config.temporal_patch_size,
     );
     let size = images.size();
-    let (channels, height, width) = (size[1], size[2], size[3]);
+    let (n, channels, height, width) = (size[0], size[1], size[2], size[3]);
     let (gh, gw) = (height / p, width / p);
     let patches = images
-        .reshape([channels, gh / m, m, p, gw / m, m, p])
-        .permute([1, 4, 2, 5, 0, 3, 6])
-        .unsqueeze(5)
-        .expand([gh / m, gw / m, m, m, channels, tp, p, p], false)
-        .reshape([gh * gw, channels * tp * p * p]);
+        .reshape([n, channels, gh / m, m, p, gw / m, m, p])
+        .permute([0, 2, 5, 3, 6, 1, 4, 7])
+        .unsqueeze(6)
+        .expand([n, gh / m, gw / m, m, m, channels, tp, p, p], false)
+        .reshape([n * gh * gw, channels * tp * p * p]);
     (patches.to_device(Device::Cpu), [1, gh, gw])
 }
 
@@ -202,5 +246,49 @@ mod tests {
         // Patch 1 is (row 0, col 1); patch 4 starts the second merge window (cols 4..8).
         assert_eq!(patches.double_value(&[1, 0]), 2.0);
         assert_eq!(patches.double_value(&[4, 0]), 4.0);
+    }
+
+    /// Batching is only a speed-up: every image's patches and grid are those it gets alone,
+    /// in the input order, whatever the mix of sizes.
+    #[test]
+    fn batched_preprocessing_matches_one_image_at_a_time() {
+        let config = ImageProcessorConfig {
+            patch_size: 4,
+            temporal_patch_size: 2,
+            merge_size: 2,
+            min_pixels: 32 * 32,
+            max_pixels: 64 * 64,
+            ..Default::default()
+        };
+        let image = |height: i64, width: i64, seed: u8| RgbImage {
+            height,
+            width,
+            pixels: (0..height * width * 3)
+                .map(|i| (i as u8).wrapping_mul(31).wrapping_add(seed))
+                .collect(),
+        };
+        let images = [
+            image(24, 24, 1),
+            image(40, 32, 2),
+            image(24, 24, 3),
+            image(40, 32, 4),
+        ];
+        let refs: Vec<&RgbImage> = images.iter().collect();
+        let batched = preprocess_images(&refs, &config).unwrap();
+        assert_eq!(batched.len(), 4);
+        for (image, (patches, grid)) in images.iter().zip(&batched) {
+            let (alone, alone_grid) = preprocess_image(image, &config).unwrap();
+            assert_eq!(*grid, alone_grid);
+            assert_eq!(patches.size(), alone.size());
+            assert_eq!(f64::try_from((patches - alone).abs().max()).unwrap(), 0.0);
+        }
+        // The 24x24 images were scaled up to the minimum area; the others kept their size.
+        assert_eq!(batched[0].1, [1, 8, 8]);
+        assert_eq!(batched[1].1, [1, 10, 8]);
+        assert_ne!(
+            f64::try_from((&batched[0].0 - &batched[2].0).abs().max()).unwrap(),
+            0.0,
+            "distinct images stay distinct"
+        );
     }
 }

@@ -8,7 +8,9 @@ pub mod tokenizer;
 
 use tch::{Kind, Tensor};
 
-pub use image::{ImageProcessorConfig, RgbImage, preprocess_image, smart_resize};
+pub use image::{
+    ImageProcessorConfig, RgbImage, preprocess_image, preprocess_images, smart_resize,
+};
 pub use tokenizer::QwenTokenizer;
 
 use crate::error::ModelError;
@@ -47,17 +49,30 @@ pub fn build_batch(
     padding: PaddingSide,
 ) -> Result<MultimodalBatch, ModelError> {
     let merge_area = image_config.merge_size * image_config.merge_size;
-    let mut patches = Vec::new();
-    let mut grids: Vec<GridThw> = Vec::new();
+    let images: Vec<&RgbImage> = samples.iter().flat_map(|s| s.images.iter()).collect();
+    let processed = preprocess_images(&images, image_config).map_err(|(image, message)| {
+        // Name the sample the image belongs to.
+        let mut seen = 0;
+        let index = samples
+            .iter()
+            .position(|s| {
+                seen += s.images.len();
+                image < seen
+            })
+            .unwrap_or(0);
+        ModelError::Input {
+            name: format!("sample {index} image"),
+            message,
+        }
+    })?;
+    let mut processed = processed.into_iter();
+    let mut patches = Vec::with_capacity(images.len());
+    let mut grids: Vec<GridThw> = Vec::with_capacity(images.len());
     let mut sequences = Vec::with_capacity(samples.len());
-    for (index, sample) in samples.iter().enumerate() {
+    for sample in samples {
         let mut text = String::new();
-        for image in sample.images {
-            let (image_patches, grid) =
-                preprocess_image(image, image_config).map_err(|message| ModelError::Input {
-                    name: format!("sample {index} image"),
-                    message,
-                })?;
+        for _ in sample.images {
+            let (image_patches, grid) = processed.next().expect("one result an image");
             let tokens = grid.iter().product::<i64>() / merge_area;
             text.push_str("<|vision_start|>");
             text.push_str(&"<|image_pad|>".repeat(tokens as usize));
