@@ -5,6 +5,8 @@
 mod cli;
 
 fn main() -> std::process::ExitCode {
+    // A reader that stops early (`| head`) ends the program quietly instead of a panic.
+    sgwam_cli_support::exit_quietly_on_closed_stdout();
     cli::init_tracing();
     match cli::run() {
         Ok(code) => code,

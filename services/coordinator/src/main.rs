@@ -7,6 +7,8 @@ use sgwam_coordinator::telemetry::init_logging;
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
+    // A reader that stops early (`| head`) ends the program quietly instead of a panic.
+    sgwam_cli_support::exit_quietly_on_closed_stdout();
     let args = CoordinatorArgs::parse();
     let check_only = args.check_config;
     let config = args.resolve().context("failed to load configuration")?;

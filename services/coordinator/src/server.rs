@@ -119,6 +119,28 @@ impl Drop for RunningCoordinator {
     }
 }
 
+/// Every gRPC service the router below serves, and so all that reflection advertises: the
+/// proto crate's descriptors also describe `PolicyService`, which `sgwam-policy` serves and
+/// the coordinator does not.
+pub const SERVED_SERVICES: [&str; 6] = [
+    sgwam_proto::v1::job_service_server::SERVICE_NAME,
+    sgwam_proto::v1::worker_service_server::SERVICE_NAME,
+    sgwam_proto::v1::sweep_service_server::SERVICE_NAME,
+    tonic_health::pb::health_server::SERVICE_NAME,
+    tonic_reflection::pb::v1::server_reflection_server::SERVICE_NAME,
+    tonic_reflection::pb::v1alpha::server_reflection_server::SERVICE_NAME,
+];
+
+/// Reflection over the API's descriptors, advertising only [`SERVED_SERVICES`].
+fn reflection_builder() -> tonic_reflection::server::Builder<'static> {
+    let builder = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(sgwam_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET);
+    SERVED_SERVICES
+        .iter()
+        .fold(builder, |builder, name| builder.with_service_name(*name))
+}
+
 /// Opens the store, starts the loops and serves gRPC (and /metrics) until shut down.
 pub async fn start(config: &CoordinatorConfig) -> Result<RunningCoordinator, ServerError> {
     let store = SqlJobStore::connect(&config.database_url).await?;
@@ -193,14 +215,8 @@ pub async fn start_with_store(
         .set_serving::<SweepServiceServer<SweepApi>>()
         .await;
     // Both reflection versions: newer grpcurl speaks v1, older tools only v1alpha.
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(sgwam_proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
-    let reflection_alpha = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(sgwam_proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1alpha()?;
+    let reflection = reflection_builder().build_v1()?;
+    let reflection_alpha = reflection_builder().build_v1alpha()?;
 
     let mut builder = Server::builder();
     if let Some(tls) = &config.tls {

@@ -730,7 +730,7 @@ async fn bad_specs_and_bad_tokens_are_refused() {
         serving.status,
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
     );
-    // Reflection lists every service (what grpcurl needs), behind the token like the API.
+    // Reflection lists the served services (what grpcurl needs), behind the token like the API.
     let mut reflection = tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient::with_interceptor(
         channel.clone(),
         auth(Some(TOKEN)),
@@ -761,18 +761,20 @@ async fn bad_specs_and_bad_tokens_are_refused() {
     else {
         panic!("expected a service list, got {answer:?}");
     };
-    let names: Vec<String> = services.service.into_iter().map(|s| s.name).collect();
-    for service in [
-        "sgwam.v1.JobService",
-        "sgwam.v1.WorkerService",
-        "sgwam.v1.SweepService",
-        "grpc.health.v1.Health",
-    ] {
-        assert!(
-            names.iter().any(|name| name == service),
-            "{service} not in {names:?}"
-        );
-    }
+    let mut names: Vec<String> = services.service.into_iter().map(|s| s.name).collect();
+    names.sort();
+    // Exactly the services served: not PolicyService, whose descriptor the API also holds.
+    assert_eq!(
+        names,
+        [
+            "grpc.health.v1.Health",
+            "grpc.reflection.v1.ServerReflection",
+            "grpc.reflection.v1alpha.ServerReflection",
+            "sgwam.v1.JobService",
+            "sgwam.v1.SweepService",
+            "sgwam.v1.WorkerService",
+        ]
+    );
     // Sweeps are served (tests/sweeps.rs covers them): an unknown sweep is NotFound.
     let mut sweeps =
         sweep_service_client::SweepServiceClient::with_interceptor(channel, auth(Some(TOKEN)));

@@ -126,6 +126,8 @@ struct EvalOutput<'a> {
 }
 
 fn main() -> anyhow::Result<()> {
+    // A reader that stops early (`| head`) ends the program quietly instead of a panic.
+    sgwam_cli_support::exit_quietly_on_closed_stdout();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

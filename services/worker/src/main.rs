@@ -40,6 +40,8 @@ struct Args {
 }
 
 fn main() -> anyhow::Result<()> {
+    // A reader that stops early (`| head`) ends the program quietly instead of a panic.
+    sgwam_cli_support::exit_quietly_on_closed_stdout();
     let args = Args::parse();
     let filter =
         tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
