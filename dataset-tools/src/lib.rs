@@ -37,7 +37,8 @@ pub use loader::{AugmentationConfig, Cursor, Loader, LoaderConfig, LoaderViews};
 pub use normalize::{Normalization, Normalizer};
 pub use sample::{ACTION_DIM, Action, Batch, Sample, TeacherFeatures};
 pub use store::{
-    ImageOrientation, Manifest, StoreReader, StoreWriter, WriterConfig, validate_store,
+    ImageOrientation, Manifest, StoreLocation, StoreReader, StoreWriter, WriterConfig,
+    is_local_url, store_url_problem, validate_store,
 };
 pub use teacher_cache::TeacherCache;
 

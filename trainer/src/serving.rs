@@ -5,24 +5,32 @@
 //!
 //! `sgwam-trainer predict`, the policy server and the closed-loop evaluator all go through
 //! [`ServedPolicy::predict`], so what is evaluated is what is served.
+//!
+//! A policy is named by its location: a local directory or `file://` URL, or an object-store
+//! URL (the object-store features of the build), which is copied to a temporary directory
+//! for loading. A checkpoint is enough on its own: it holds the backbone's architecture and
+//! tokenizer, so the pretrained backbone's folder need not exist where it is served.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use sgwam_dataset::{ImageSize, Normalizer, StoreReader};
+use sgwam_dataset::{ImageSize, Normalizer, StoreLocation, StoreReader, is_local_url};
 use tch::{Device, Kind};
 
 use crate::baselines::{BaselineBatchBuilder, BaselinePolicy};
-use crate::checkpoint::read_checkpoint;
+use crate::checkpoint::{Checkpoint, LocalCopy, open_checkpoint};
 use crate::preprocess::{
     self, ImageProcessorConfig, PaddingSide, PromptSample, QwenTokenizer, RgbImage,
 };
-use crate::sgwam::policy::DEPLOYED_WEIGHTS;
+use crate::sgwam::policy::{DEPLOYED_BACKBONE_CONFIG, DEPLOYED_CONFIG, DEPLOYED_WEIGHTS};
 use crate::sgwam::{SgWamConfig, SgWamPolicy};
 use crate::train::TrainConfig;
 use crate::train::config::DataConfig;
 use crate::train::model::Policy;
-use crate::train::trainer::{ONLINE_FILE, checkpoint_architecture, checkpoint_config, copy_into};
+use crate::train::trainer::{
+    ONLINE_FILE, TOKENIZER_FILE, checkpoint_architecture, checkpoint_config, checkpoint_tokenizer,
+    copy_into,
+};
 
 /// Camera views per request: the main view, then the wrist view (the order of training).
 pub const VIEWS: usize = 2;
@@ -43,7 +51,8 @@ pub struct PolicyInput {
 /// Where the served policy came from, and how it maps its outputs back to actions.
 #[derive(Debug, Clone)]
 pub struct ServedPolicyInfo {
-    pub source: PathBuf,
+    /// The location it was loaded from, as given.
+    pub source: String,
     /// Optimizer step of the checkpoint (0 for an exported directory).
     pub step: u64,
     /// Square side both views are resized to before the processor; `None` keeps them as
@@ -64,35 +73,34 @@ pub struct ServedPolicy {
     image_config: ImageProcessorConfig,
 }
 
-/// The training-time SG-WAM policy of a checkpoint with its online parameters loaded, its
-/// config and its step.
+/// The training-time SG-WAM policy of a checkpoint with its online parameters loaded, and
+/// its config.
 pub fn policy_from_checkpoint(
-    dir: &Path,
+    checkpoint: &Checkpoint,
     device: Device,
-) -> anyhow::Result<(SgWamPolicy, TrainConfig, u64)> {
-    match any_checkpoint_policy(dir, device, true)? {
-        (Policy::SgWam(policy), config, step) => Ok((policy, config, step)),
-        (Policy::Baseline(_), config, _) => anyhow::bail!(
+) -> anyhow::Result<(SgWamPolicy, TrainConfig)> {
+    match any_checkpoint_policy(checkpoint, device, true)? {
+        (Policy::SgWam(policy), config) => Ok((policy, config)),
+        (Policy::Baseline(_), config) => anyhow::bail!(
             "{} holds a {} baseline, not an SG-WAM policy",
-            dir.display(),
+            checkpoint.location,
             config.model.kind.name()
         ),
     }
 }
 
-/// A checkpoint's policy of any `model.kind`, its config and its step; with `load_weights`
-/// false the same architecture with fresh random weights (the evaluator's floor).
+/// A checkpoint's policy of any `model.kind` and its config; with `load_weights` false the
+/// same architecture with fresh random weights (the evaluator's floor).
 fn any_checkpoint_policy(
-    dir: &Path,
+    checkpoint: &Checkpoint,
     device: Device,
     load_weights: bool,
-) -> anyhow::Result<(Policy, TrainConfig, u64)> {
-    let checkpoint = read_checkpoint(dir)?;
-    let config = checkpoint_config(&checkpoint)?;
+) -> anyhow::Result<(Policy, TrainConfig)> {
+    let config = checkpoint_config(checkpoint)?;
     let policy = if config.model.kind.is_baseline() {
         Policy::Baseline(BaselinePolicy::new(&config.model, device)?)
     } else {
-        Policy::SgWam(checkpoint_architecture(&checkpoint, device)?.0)
+        Policy::SgWam(checkpoint_architecture(checkpoint, device)?.0)
     };
     if load_weights {
         copy_into(
@@ -101,83 +109,133 @@ fn any_checkpoint_policy(
             ONLINE_FILE,
         )?;
     }
-    Ok((policy, config, checkpoint.step))
+    Ok((policy, config))
+}
+
+/// Writes the deployed part of `policy` (see [`SgWamPolicy::export_deployed`]) to `url`: a
+/// local directory, or an object-store prefix it is uploaded to with the weights last, so a
+/// reader that finds `policy.safetensors` finds the whole export.
+pub fn export_policy(
+    policy: &SgWamPolicy,
+    tokenizer: Option<&Path>,
+    url: &str,
+) -> anyhow::Result<()> {
+    if is_local_url(url) {
+        let dir = Path::new(url.strip_prefix("file://").unwrap_or(url));
+        return Ok(policy.export_deployed(dir, tokenizer)?);
+    }
+    let target = StoreLocation::open(url, false)?;
+    let staging = LocalCopy::new("export").context("staging the export")?;
+    policy.export_deployed(staging.path(), tokenizer)?;
+    let mut files = vec![DEPLOYED_CONFIG, DEPLOYED_BACKBONE_CONFIG];
+    if tokenizer.is_some() {
+        files.push(TOKENIZER_FILE);
+    }
+    files.push(DEPLOYED_WEIGHTS);
+    for file in files {
+        target.put_file(file, &staging.path().join(file))?;
+    }
+    Ok(())
+}
+
+/// What a policy location holds, read into local files.
+enum PolicySource {
+    /// An exported policy directory; `_copy` keeps a remote export's local copy alive.
+    Export {
+        dir: PathBuf,
+        _copy: Option<LocalCopy>,
+    },
+    Checkpoint(Checkpoint),
+}
+
+impl PolicySource {
+    fn open(location: &str) -> anyhow::Result<PolicySource> {
+        if is_local_url(location) {
+            let dir = PathBuf::from(location.strip_prefix("file://").unwrap_or(location));
+            if dir.join(DEPLOYED_WEIGHTS).exists() {
+                return Ok(PolicySource::Export { dir, _copy: None });
+            }
+            return Ok(PolicySource::Checkpoint(open_checkpoint(location)?));
+        }
+        let store = StoreLocation::open(location.trim_end_matches('/'), false)?;
+        if !store.exists(DEPLOYED_WEIGHTS)? {
+            return Ok(PolicySource::Checkpoint(open_checkpoint(location)?));
+        }
+        let copy = LocalCopy::new("policy").context("staging the exported policy")?;
+        for file in [DEPLOYED_WEIGHTS, DEPLOYED_CONFIG, DEPLOYED_BACKBONE_CONFIG] {
+            store.get_to_file(file, &copy.path().join(file))?;
+        }
+        if store.exists(TOKENIZER_FILE)? {
+            store.get_to_file(TOKENIZER_FILE, &copy.path().join(TOKENIZER_FILE))?;
+        }
+        Ok(PolicySource::Export {
+            dir: copy.path().to_path_buf(),
+            _copy: Some(copy),
+        })
+    }
 }
 
 impl ServedPolicy {
-    /// Loads `dir`: an exported policy (`policy.safetensors`) or a training checkpoint. For a
-    /// checkpoint trained on a store, the image size and the action normalisation come from
-    /// its config and the store's statistics (`store_url` overrides where the store is now).
-    pub fn load(dir: &Path, device: Device, store_url: Option<&str>) -> anyhow::Result<Self> {
-        Self::load_with(dir, device, store_url, true)
+    /// Loads the policy at `location` (a path or URL): an exported policy
+    /// (`policy.safetensors`) or a training checkpoint. For a checkpoint trained on a store,
+    /// the image size and the action normalisation come from its config and the store's
+    /// statistics (`store_url` overrides where the store is now).
+    pub fn load(location: &str, device: Device, store_url: Option<&str>) -> anyhow::Result<Self> {
+        Self::load_with(
+            PolicySource::open(location)?,
+            location,
+            device,
+            store_url,
+            true,
+        )
     }
 
     /// A policy of the checkpoint's architecture, preprocessing and action units with random
     /// weights (from the current libtorch seed): the floor a trained policy must clear.
     pub fn random_like(
-        dir: &Path,
+        location: &str,
         device: Device,
         store_url: Option<&str>,
     ) -> anyhow::Result<Self> {
+        let source = PolicySource::open(location)?;
         anyhow::ensure!(
-            !dir.join(DEPLOYED_WEIGHTS).exists(),
-            "{}: random weights need a training checkpoint (its config), not an exported policy",
-            dir.display()
+            matches!(source, PolicySource::Checkpoint(_)),
+            "{location}: random weights need a training checkpoint (its config), not an exported policy"
         );
-        Self::load_with(dir, device, store_url, false)
+        Self::load_with(source, location, device, store_url, false)
     }
 
     fn load_with(
-        dir: &Path,
+        source: PolicySource,
+        location: &str,
         device: Device,
         store_url: Option<&str>,
         load_weights: bool,
     ) -> anyhow::Result<Self> {
-        let (policy, model, info) = if dir.join(DEPLOYED_WEIGHTS).exists() {
-            let policy = SgWamPolicy::load_deployed(dir, device)?;
-            let model = policy.config.clone();
-            let normalizer = store_url
-                .map(|url| store_normalizer(url, Default::default(), false))
-                .transpose()?;
-            let info = ServedPolicyInfo {
-                source: dir.to_path_buf(),
-                step: 0,
-                image_size: None,
-                normalizer,
-            };
-            (Policy::SgWam(policy), model, info)
-        } else {
-            let (policy, config, step) = any_checkpoint_policy(dir, device, load_weights)?;
-            let model = config.model.clone();
-            let with_state = config.model.kind.reads_state(&config.model.baseline);
-            let (image_size, normalizer) = match config.data {
-                DataConfig::Store {
-                    url,
-                    image_size,
-                    normalization,
-                    ..
-                } => {
-                    let url = store_url.unwrap_or(url.as_str());
-                    (
-                        Some(image_size),
-                        Some(store_normalizer(url, normalization, with_state)?),
-                    )
-                }
-                DataConfig::Synthetic { image_size, .. } => (Some(image_size), None),
-            };
-            let info = ServedPolicyInfo {
-                source: dir.to_path_buf(),
-                step,
-                image_size,
-                normalizer,
-            };
-            (policy, model, info)
-        };
-        let tokenizer_file = dir.join("tokenizer.json");
-        let tokenizer = match &model.backbone.pretrained {
-            _ if tokenizer_file.exists() => QwenTokenizer::from_file(&tokenizer_file)?,
-            Some(pretrained) => QwenTokenizer::from_file(&pretrained.join("tokenizer.json"))?,
-            None => QwenTokenizer::byte_level(),
+        let (policy, model, info, tokenizer) = match source {
+            PolicySource::Export { dir, _copy } => {
+                let policy = SgWamPolicy::load_deployed(&dir, device)?;
+                let model = policy.config.clone();
+                let normalizer = store_url
+                    .map(|url| store_normalizer(url, Default::default(), false))
+                    .transpose()?;
+                let info = ServedPolicyInfo {
+                    source: location.to_string(),
+                    step: 0,
+                    image_size: None,
+                    normalizer,
+                };
+                let tokenizer_file = dir.join(TOKENIZER_FILE);
+                let tokenizer = match &model.backbone.pretrained {
+                    _ if tokenizer_file.exists() => QwenTokenizer::from_file(&tokenizer_file)?,
+                    Some(pretrained) => QwenTokenizer::from_file(&pretrained.join(TOKENIZER_FILE))?,
+                    None => QwenTokenizer::byte_level(),
+                };
+                (Policy::SgWam(policy), model, info, tokenizer)
+            }
+            PolicySource::Checkpoint(checkpoint) => {
+                Self::checkpoint_parts(&checkpoint, device, store_url, load_weights)?
+            }
         };
         Ok(Self {
             policy,
@@ -186,6 +244,47 @@ impl ServedPolicy {
             tokenizer,
             image_config: ImageProcessorConfig::default(),
         })
+    }
+
+    /// A checkpoint's policy, model configuration, what maps its outputs to actions, and its
+    /// tokenizer.
+    fn checkpoint_parts(
+        checkpoint: &Checkpoint,
+        device: Device,
+        store_url: Option<&str>,
+        load_weights: bool,
+    ) -> anyhow::Result<(Policy, SgWamConfig, ServedPolicyInfo, QwenTokenizer)> {
+        let (policy, config) = any_checkpoint_policy(checkpoint, device, load_weights)?;
+        let tokenizer = match &policy {
+            Policy::SgWam(_) => checkpoint_tokenizer(checkpoint, &config)?,
+            // A baseline hashes its words; the tokenizer is never used.
+            Policy::Baseline(_) => QwenTokenizer::byte_level(),
+        };
+        let step = checkpoint.step;
+        let model = config.model.clone();
+        let with_state = config.model.kind.reads_state(&config.model.baseline);
+        let (image_size, normalizer) = match config.data {
+            DataConfig::Store {
+                url,
+                image_size,
+                normalization,
+                ..
+            } => {
+                let url = store_url.unwrap_or(url.as_str());
+                (
+                    Some(image_size),
+                    Some(store_normalizer(url, normalization, with_state)?),
+                )
+            }
+            DataConfig::Synthetic { image_size, .. } => (Some(image_size), None),
+        };
+        let info = ServedPolicyInfo {
+            source: checkpoint.location.clone(),
+            step,
+            image_size,
+            normalizer,
+        };
+        Ok((policy, model, info, tokenizer))
     }
 
     /// Steps per chunk (H).

@@ -47,7 +47,11 @@ fn trains_from_a_synthetic_store_and_resumes_its_cursor_exactly() {
     let mut first = Trainer::new(config(&url, 4), Device::Cpu).unwrap();
     first.train_step().unwrap();
     first.train_step().unwrap();
-    first.save_checkpoint(&checkpoints).unwrap();
+    first
+        .save_checkpoint(&sgwam_trainer::checkpoint::CheckpointRoot::local(
+            &checkpoints,
+        ))
+        .unwrap();
     let mut resumed = Trainer::new(config(&url, 4), Device::Cpu).unwrap();
     resumed
         .resume(

@@ -123,6 +123,17 @@ impl StoreLocation {
     /// Opens the location named by `url`: a local path, `file://`, or a cloud URL.
     /// With `create`, a missing local directory is created (for writers).
     pub fn open(url: &str, create: bool) -> Result<StoreLocation> {
+        Self::open_with_options(url, create, &[])
+    }
+
+    /// [`Self::open`] with backend options laid over the environment's (the keys of
+    /// `object_store`'s builders, e.g. `aws_endpoint`, `aws_allow_http`), for a store
+    /// configured in code rather than in the process environment. Local paths take none.
+    pub fn open_with_options(
+        url: &str,
+        create: bool,
+        options: &[(String, String)],
+    ) -> Result<StoreLocation> {
         let invalid = |reason: String| DatasetError::InvalidUrl {
             url: url.to_owned(),
             reason,
@@ -157,8 +168,9 @@ impl StoreLocation {
         if let Some(problem) = missing_feature(parsed.scheme()) {
             return Err(invalid(problem));
         }
-        let (store, prefix) = object_store::parse_url_opts(&parsed, std::env::vars())
-            .map_err(|e| invalid(e.to_string()))?;
+        let settings = std::env::vars().chain(options.iter().cloned());
+        let (store, prefix) =
+            object_store::parse_url_opts(&parsed, settings).map_err(|e| invalid(e.to_string()))?;
         Ok(Self::with_store(url, Arc::from(store), prefix))
     }
 
@@ -171,6 +183,16 @@ impl StoreLocation {
             prefix,
             local_root: None,
         }
+    }
+
+    /// A fresh, empty store in this process's memory, named `url` in messages: the backend
+    /// of tests of code that writes to object stores. Clones share it.
+    pub fn in_memory(url: &str) -> StoreLocation {
+        Self::with_store(
+            url,
+            Arc::new(object_store::memory::InMemory::new()),
+            Path::default(),
+        )
     }
 
     /// The location of `relative` under this one (`<url>/<relative>`), on the same backend.
@@ -399,8 +421,6 @@ fn read_full(file: &mut std::fs::File, buffer: &mut [u8]) -> std::io::Result<usi
 
 #[cfg(test)]
 mod tests {
-    use object_store::memory::InMemory;
-
     use super::*;
 
     #[test]

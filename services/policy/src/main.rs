@@ -34,8 +34,9 @@ enum Command {
 
 #[derive(Debug, clap::Args)]
 struct PolicyArgs {
-    /// A training checkpoint (`.../checkpoints/step-NNNNNNNN`) or an exported policy.
-    checkpoint: PathBuf,
+    /// A training checkpoint (`.../checkpoints/step-NNNNNNNN`) or an exported policy: a
+    /// directory or an object-store URL.
+    checkpoint: String,
     /// `cpu`, `cuda`, `cuda:N` or `auto`.
     #[arg(long, default_value = "auto")]
     device: String,
@@ -114,7 +115,7 @@ struct EvalSettings {
 #[derive(serde::Serialize)]
 struct EvalOutput<'a> {
     /// The checkpoint evaluated; `None` for the scripted expert.
-    checkpoint: Option<&'a std::path::Path>,
+    checkpoint: Option<&'a str>,
     /// `model.kind` of the policy (`scripted_expert` for the expert).
     kind: &'a str,
     step: u64,
@@ -157,7 +158,7 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.max_batch > 0, "--max-batch must be at least 1");
     let policy = load(&args.policy, false)?;
     let description = PolicyDescription {
-        checkpoint: policy.info.source.display().to_string(),
+        checkpoint: policy.info.source.clone(),
         step: policy.info.step,
         horizon: policy.horizon() as u32,
         action_dim: policy.action_dim() as u32,
@@ -263,7 +264,7 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let sampling = noise_scale.map_or(String::new(), |s| format!(", noise scale {s}"));
     let heading = format!(
         "{} ({}, step {}, {weights}{sampling}), {} episodes per task:",
-        args.policy.checkpoint.display(),
+        args.policy.checkpoint,
         kind.name(),
         policy.info.step,
         config.episodes_per_task

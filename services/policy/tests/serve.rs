@@ -9,6 +9,7 @@ use sgwam_policy::batcher::{self, BatchingConfig};
 use sgwam_policy::service::{PolicyDescription, PolicyServiceImpl, serve};
 use sgwam_proto::v1::policy_service_client::PolicyServiceClient;
 use sgwam_proto::v1::{GetPolicyInfoRequest, InferRequest, RgbImage};
+use sgwam_trainer::checkpoint::CheckpointRoot;
 use sgwam_trainer::serving::{PolicyInput, ServedPolicy};
 use sgwam_trainer::train::{MemorySink, NoHooks, TrainConfig, Trainer};
 use tch::Device;
@@ -28,7 +29,11 @@ fn tiny_checkpoint(root: &std::path::Path) -> PathBuf {
     config.optim.warmup_steps = 1;
     let mut trainer = Trainer::new(config, Device::Cpu).unwrap();
     trainer
-        .run(&mut MemorySink::default(), Some(root), &mut NoHooks)
+        .run(
+            &mut MemorySink::default(),
+            Some(&CheckpointRoot::local(root)),
+            &mut NoHooks,
+        )
         .unwrap();
     root.join("step-00000002")
 }
@@ -74,7 +79,7 @@ async fn concurrent_requests_share_forward_passes_and_match_the_local_policy() {
     // A second copy of the same policy gives the expected chunks. The flow-matching noise
     // comes from libtorch's process-wide generator, so values are compared for a lone
     // request with the seed set right before it; batched answers are checked for shape.
-    let policy = ServedPolicy::load(&checkpoint, Device::Cpu, None).unwrap();
+    let policy = ServedPolicy::load(checkpoint.to_str().unwrap(), Device::Cpu, None).unwrap();
     let description = PolicyDescription {
         checkpoint: checkpoint.display().to_string(),
         step: policy.info.step,
@@ -131,7 +136,7 @@ async fn concurrent_requests_share_forward_passes_and_match_the_local_policy() {
     for request in requests {
         answers.push(request.await.unwrap());
     }
-    let local = ServedPolicy::load(&checkpoint, Device::Cpu, None).unwrap();
+    let local = ServedPolicy::load(checkpoint.to_str().unwrap(), Device::Cpu, None).unwrap();
     for answer in &answers {
         assert_eq!((answer.horizon, answer.action_dim), (8, 7));
         assert_eq!(answer.actions.len(), 8 * 7);

@@ -2,8 +2,6 @@
 //! becomes an `EvalConfig`, the checkpoint a `ServedPolicy` (what `sgwam eval` and the policy
 //! server run, so what is measured is what is served), and the report the wire result.
 
-use std::path::Path;
-
 use anyhow::Context;
 use sgwam_dataset::sim::{Suite, TASKS_PER_SUITE};
 use sgwam_policy::eval::{EvalConfig, EvalReport, Rate, RateRows, evaluate};
@@ -47,12 +45,12 @@ pub fn eval_config(spec: &EvaluationSpec) -> anyhow::Result<EvalConfig> {
     })
 }
 
-/// Loads the checkpoint in `dir` and runs every episode of `spec` on it (blocking: call it
-/// from a blocking thread). Progress goes to the log after each task.
-pub fn run(dir: &Path, device: Device, spec: &EvaluationSpec) -> anyhow::Result<EvalReport> {
+/// Loads the checkpoint at `uri` (a path or URL) and runs every episode of `spec` on it
+/// (blocking: call it from a blocking thread). Progress goes to the log after each task.
+pub fn run(uri: &str, device: Device, spec: &EvaluationSpec) -> anyhow::Result<EvalReport> {
     let config = eval_config(spec)?;
-    let mut policy = ServedPolicy::load(dir, device, None)
-        .with_context(|| format!("loading the checkpoint {}", dir.display()))?;
+    let mut policy = ServedPolicy::load(uri, device, None)
+        .with_context(|| format!("loading the checkpoint {uri}"))?;
     policy
         .set_noise_scale_flag(spec.noise_scale)
         .context("evaluation.noise_scale")?;

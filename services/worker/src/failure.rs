@@ -87,13 +87,14 @@ pub fn classify(
     RunError { error, kind }
 }
 
-/// Whether an I/O error (of the disk or a checkpoint file) is among the causes.
+/// Whether an I/O error (of the disk, a checkpoint file or the object store checkpoints go
+/// to) is among the causes.
 fn is_storage(error: &anyhow::Error) -> bool {
     error.chain().any(|cause| {
         cause.is::<std::io::Error>()
             || matches!(
                 cause.downcast_ref::<CheckpointError>(),
-                Some(CheckpointError::Io { .. })
+                Some(CheckpointError::Io { .. } | CheckpointError::Store { .. })
             )
     })
 }

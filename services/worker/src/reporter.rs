@@ -10,7 +10,6 @@
 //! [`FINAL_DELIVERY`], so a coordinator that restarts meanwhile still learns all of it.
 
 use std::collections::VecDeque;
-use std::path::Path;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -85,11 +84,12 @@ impl Reporter {
         self.lock().points.extend(points);
     }
 
-    /// Queues the record of a checkpoint rank 0 wrote, with the steps retention deleted.
+    /// Queues the record of a checkpoint rank 0 wrote (at `uri`: `file://…` or an
+    /// object-store URL), with the steps retention deleted.
     pub fn queue_checkpoint(
         &self,
         step: u64,
-        dir: &Path,
+        uri: &str,
         metrics: &StepMetrics,
         retired_steps: Vec<u64>,
     ) {
@@ -98,7 +98,7 @@ impl Reporter {
             job_id: self.assignment.job_id.clone(),
             run_id: self.assignment.run_id,
             step,
-            uri: format!("file://{}", dir.display()),
+            uri: uri.to_string(),
             metrics: metrics.scalars().into_iter().collect(),
             retired_steps,
         };

@@ -1,7 +1,6 @@
 //! One assigned run: rendezvous, training on a blocking thread, and the reports.
 
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -11,7 +10,7 @@ use sgwam_proto::v1::{
     Assignment, EvaluationResult, EvaluationSpec, EvaluationState, FailureKind,
     GetRendezvousRequest, MetricPoint, PublishRendezvousRequest, RunState,
 };
-use sgwam_trainer::checkpoint::read_checkpoint;
+use sgwam_trainer::checkpoint::{CheckpointRoot, open_checkpoint};
 use sgwam_trainer::collective::{
     NcclCollective, NcclConfig, NcclUniqueId, TcpCollective, TcpCollectiveConfig,
 };
@@ -70,7 +69,7 @@ enum Report {
     Metrics(StepMetrics),
     Checkpoint {
         step: u64,
-        dir: PathBuf,
+        url: String,
         metrics: StepMetrics,
         /// Steps retention deleted after this checkpoint was written.
         retired: Vec<u64>,
@@ -179,16 +178,18 @@ async fn run_traced(
     control.finish();
 }
 
-/// The checkpoint a run ends on: its step and directory.
-type FinalCheckpoint = (u64, PathBuf);
+/// The checkpoint a run ends on: its step and URL.
+type FinalCheckpoint = (u64, String);
 
 /// The checkpoint the run resumed from, when it wrote none (it resumed at its last step).
 fn resumed_checkpoint(assignment: &Assignment) -> Option<FinalCheckpoint> {
     if assignment.resume_checkpoint_uri.is_empty() {
         return None;
     }
-    let dir = local_path(&assignment.resume_checkpoint_uri).ok()?;
-    Some((assignment.resume_step, dir))
+    Some((
+        assignment.resume_step,
+        assignment.resume_checkpoint_uri.clone(),
+    ))
 }
 
 /// Rank 0 after the last step: evaluates the final checkpoint as the job's spec asks and
@@ -201,12 +202,11 @@ async fn evaluate_final(
     checkpoint: Option<FinalCheckpoint>,
     device: Device,
 ) -> Result<(), String> {
-    let Some((step, dir)) = checkpoint else {
+    let Some((step, uri)) = checkpoint else {
         let reason = "the run wrote no checkpoint to evaluate".to_string();
         reporter.evaluation(failed_result(0, "", &reason)).await?;
         return Err(reason);
     };
-    let uri = format!("file://{}", dir.display());
     let running = EvaluationResult {
         state: EvaluationState::Running as i32,
         checkpoint_step: step,
@@ -214,15 +214,17 @@ async fn evaluate_final(
         ..Default::default()
     };
     reporter.evaluation(running).await?;
-    tracing::info!(step, dir = %dir.display(), "evaluating the final checkpoint");
+    tracing::info!(step, %uri, "evaluating the final checkpoint");
     let started = Instant::now();
     let spec_for_thread = spec.clone();
-    let evaluated =
-        tokio::task::spawn_blocking(move || crate::evaluation::run(&dir, device, &spec_for_thread))
-            .await
-            .map_err(|error| anyhow::anyhow!("the evaluation thread panicked: {error}"))
-            .and_then(|report| report)
-            .and_then(|report| crate::evaluation::done_result(&report, step, &uri));
+    let location = uri.clone();
+    let evaluated = tokio::task::spawn_blocking(move || {
+        crate::evaluation::run(&location, device, &spec_for_thread)
+    })
+    .await
+    .map_err(|error| anyhow::anyhow!("the evaluation thread panicked: {error}"))
+    .and_then(|report| report)
+    .and_then(|report| crate::evaluation::done_result(&report, step, &uri));
     match evaluated {
         Ok(result) => {
             tracing::info!(
@@ -270,11 +272,10 @@ async fn train(
     let collective = join_collective(&mut client, worker_id, assignment, config)
         .await
         .map_err(RunError::peer_lost)?;
-    let output = local_path(&assignment.output_url).map_err(RunError::storage)?;
+    let output = CheckpointRoot::open(&assignment.output_url)
+        .map_err(|error| RunError::storage(error.into()))?;
     let resume = (!assignment.resume_checkpoint_uri.is_empty())
-        .then(|| local_path(&assignment.resume_checkpoint_uri))
-        .transpose()
-        .map_err(RunError::unreadable_checkpoint)?;
+        .then(|| assignment.resume_checkpoint_uri.clone());
     let (sender, mut receiver) = mpsc::unbounded_channel();
     let rank = assignment.rank as u64;
     let world_size = assignment.world_size as u64;
@@ -287,13 +288,23 @@ async fn train(
             .map_err(RunError::storage_or_training)?;
         let mut trainer = Trainer::with_parts(train_config, device, source, Box::new(collective))
             .map_err(RunError::training)?;
-        if let Some(dir) = resume {
-            let checkpoint = read_checkpoint(&dir)
+        if rank == 0 {
+            // The previous run's writer is gone: what its interrupted writes left is litter.
+            match output.remove_stale() {
+                Ok(removed) if !removed.is_empty() => {
+                    tracing::info!(?removed, "removed interrupted checkpoint writes")
+                }
+                Ok(_) => {}
+                Err(error) => tracing::warn!(%error, "cannot remove interrupted checkpoint writes"),
+            }
+        }
+        if let Some(uri) = resume {
+            let checkpoint = open_checkpoint(&uri)
                 .map_err(|error| RunError::unreadable_checkpoint(error.into()))?;
             trainer
                 .resume(&checkpoint)
                 .map_err(RunError::unreadable_checkpoint)?;
-            tracing::info!(step = checkpoint.step, dir = %dir.display(), "resumed");
+            tracing::info!(step = checkpoint.step, %uri, "resumed");
         }
         let mut hooks = ChannelHooks {
             sender: sender.clone(),
@@ -325,12 +336,12 @@ async fn train(
             }
             Report::Checkpoint {
                 step,
-                dir,
+                url,
                 metrics,
                 retired,
             } => {
-                reporter.queue_checkpoint(step, &dir, &metrics, retired);
-                final_checkpoint = Some((step, dir));
+                reporter.queue_checkpoint(step, &url, &metrics, retired);
+                final_checkpoint = Some((step, url));
                 reporter.flush_once().await;
                 last_sent = Instant::now();
             }
@@ -485,17 +496,6 @@ impl Rendezvous {
     }
 }
 
-/// A URL of the local object store: `file:///path` or a plain path.
-fn local_path(url: &str) -> anyhow::Result<PathBuf> {
-    if let Some(path) = url.strip_prefix("file://") {
-        return Ok(PathBuf::from(path));
-    }
-    if url.contains("://") {
-        bail!("`{url}`: only local paths and file:// URLs are supported by this worker yet");
-    }
-    Ok(PathBuf::from(url))
-}
-
 fn points(metrics: &StepMetrics) -> Vec<MetricPoint> {
     let now = SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -545,13 +545,13 @@ impl RunHooks for ChannelHooks {
     fn on_checkpoint(
         &mut self,
         step: u64,
-        dir: &Path,
+        url: &str,
         metrics: &StepMetrics,
         retired: &[u64],
     ) -> anyhow::Result<()> {
         let _ = self.sender.send(Report::Checkpoint {
             step,
-            dir: dir.to_path_buf(),
+            url: url.to_string(),
             metrics: metrics.clone(),
             retired: retired.to_vec(),
         });

@@ -1,5 +1,6 @@
-//! Errors of the checkpoint store. Every variant names the checkpoint directory and the file in
-//! it, so an operator can tell which copy of which file to restore or delete.
+//! Errors of the checkpoint store. Every variant names the checkpoint directory (its URL for
+//! an object store) and the file in it, so an operator can tell which copy of which file to
+//! restore or delete.
 
 use std::path::PathBuf;
 
@@ -80,6 +81,13 @@ pub enum CheckpointError {
     },
     #[error("checkpoint {dir}: {file} is not listed in its manifest")]
     UnknownFile { dir: PathBuf, file: String },
+    #[error("checkpoint {dir}: cannot transfer {file}: {source}")]
+    Store {
+        dir: PathBuf,
+        file: String,
+        #[source]
+        source: sgwam_dataset::DatasetError,
+    },
     #[error("checkpoint {dir}: cannot serialize tensors into {file}: {source}")]
     Torch {
         dir: PathBuf,
@@ -102,6 +110,36 @@ impl CheckpointError {
             action,
             source,
         }
+    }
+
+    pub(crate) fn store(
+        dir: &std::path::Path,
+        file: &str,
+    ) -> impl FnOnce(sgwam_dataset::DatasetError) -> Self {
+        let (dir, file) = (dir.to_path_buf(), file.to_string());
+        move |source| Self::Store { dir, file, source }
+    }
+
+    /// The same error naming `dir` as the checkpoint: a checkpoint of an object store is
+    /// verified in a local copy, and the operator needs to hear of the original.
+    pub(crate) fn relocated(mut self, dir: &std::path::Path) -> Self {
+        match &mut self {
+            Self::Io { dir: at, .. }
+            | Self::Incomplete { dir: at, .. }
+            | Self::Manifest { dir: at, .. }
+            | Self::UnsupportedVersion { dir: at, .. }
+            | Self::StepMismatch { dir: at, .. }
+            | Self::MissingFile { dir: at, .. }
+            | Self::WrongSize { dir: at, .. }
+            | Self::Corrupted { dir: at, .. }
+            | Self::Tensors { dir: at, .. }
+            | Self::Json { dir: at, .. }
+            | Self::InvalidName { dir: at, .. }
+            | Self::UnknownFile { dir: at, .. }
+            | Self::Store { dir: at, .. }
+            | Self::Torch { dir: at, .. } => *at = dir.to_path_buf(),
+        }
+        self
     }
 
     /// Wraps an error of [`crate::weights::SafetensorsFile`], keeping only its message: the

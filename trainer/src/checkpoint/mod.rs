@@ -42,14 +42,20 @@
 //! the fact (a truncated copy, bit rot) is thus an error naming the file, and [`latest_valid`]
 //! falls back to the newest checkpoint that passes.
 //!
-//! # Storage seam
+//! # Object stores
 //!
-//! All file I/O lives in `write.rs` and `read.rs`, behind functions taking a root or checkpoint
-//! directory `Path`; an object-store backend replaces those two files, not their callers.
+//! [`CheckpointRoot`] names a root by URL: a local path or `file://` takes the protocol above;
+//! `s3://`, `gs://` and `az://` (crate features `s3`, `gcs`, `azure`) take the one of
+//! `remote.rs`: the checkpoint is staged by the same writer in a temporary directory, its files
+//! are uploaded, the manifest last, and a `step-N/` without a manifest is not a checkpoint.
+//! [`open_checkpoint`] reads either by URL, a remote one through a verified temporary copy.
+//! All file I/O lives in `write.rs`, `read.rs` and `remote.rs`.
 
 mod error;
 mod read;
+mod remote;
 mod retention;
+mod root;
 mod write;
 
 #[cfg(test)]
@@ -61,7 +67,9 @@ use serde::{Deserialize, Serialize};
 
 pub use error::CheckpointError;
 pub use read::{Checkpoint, latest_valid, list_checkpoints, read_checkpoint};
+pub use remote::LocalCopy;
 pub use retention::{KeepBest, MetricGoal, RetentionPolicy, apply_retention};
+pub use root::{CheckpointRoot, PendingCheckpoint, open_checkpoint};
 pub use write::{CheckpointWriter, remove_stale_temp_dirs, write_checkpoint};
 
 /// The manifest layout this build writes and the only one it reads.

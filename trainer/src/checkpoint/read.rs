@@ -3,10 +3,12 @@
 use std::collections::HashMap;
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde_json::Value;
 use tch::Tensor;
 
+use super::remote::LocalCopy;
 use super::write::hash_file;
 use super::{
     CHECKPOINT_FORMAT_VERSION, CheckpointError, FileEntry, FileKind, MANIFEST_FILE, Manifest,
@@ -17,12 +19,35 @@ use crate::weights::SafetensorsFile;
 /// A checkpoint that passed verification when it was read.
 #[derive(Debug, Clone)]
 pub struct Checkpoint {
+    /// The local directory holding its files: the checkpoint itself, or the verified copy of
+    /// a checkpoint of an object store (removed when the last clone is dropped).
     pub dir: PathBuf,
+    /// Where it was read from, for messages and reports: its local path, or its URL.
+    pub location: String,
     pub step: u64,
     pub manifest: Manifest,
+    copy: Option<Arc<LocalCopy>>,
 }
 
 impl Checkpoint {
+    /// The checkpoint read from an object store at `location`, verified in `copy`.
+    pub(super) fn copied(mut self, location: String, copy: LocalCopy) -> Self {
+        self.location = location;
+        self.copy = Some(Arc::new(copy));
+        self
+    }
+
+    /// Whether the manifest lists `file`.
+    pub fn has_file(&self, file: &str) -> bool {
+        self.manifest.files.contains_key(file)
+    }
+
+    /// The local path of a listed file (verified when the checkpoint was read).
+    pub fn file_path(&self, file: &str) -> Result<PathBuf, CheckpointError> {
+        self.check_listed(file)?;
+        Ok(self.dir.join(file))
+    }
+
     /// The tensors of one safetensors file of the checkpoint, as CPU tensors of their stored
     /// dtype, sorted by name.
     pub fn tensors(&self, file: &str) -> Result<Vec<(String, Tensor)>, CheckpointError> {
@@ -89,8 +114,10 @@ pub fn read_checkpoint(dir: &Path) -> Result<Checkpoint, CheckpointError> {
     }
     Ok(Checkpoint {
         dir: dir.to_path_buf(),
+        location: dir.display().to_string(),
         step: manifest.step,
         manifest,
+        copy: None,
     })
 }
 
@@ -135,11 +162,6 @@ pub fn latest_valid(root: &Path) -> Result<Option<Checkpoint>, CheckpointError> 
 }
 
 fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
-    let malformed = |message: String| CheckpointError::Manifest {
-        dir: dir.to_path_buf(),
-        file: MANIFEST_FILE.to_string(),
-        message,
-    };
     let bytes = match fs::read(dir.join(MANIFEST_FILE)) {
         Ok(bytes) => bytes,
         Err(err) if err.kind() == std::io::ErrorKind::NotFound => {
@@ -150,9 +172,19 @@ fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
         }
         Err(err) => return Err(CheckpointError::io(dir, MANIFEST_FILE, "read")(err)),
     };
+    parse_manifest(dir, &bytes)
+}
+
+/// Parses and checks the manifest of the checkpoint `dir` (named in errors).
+pub(super) fn parse_manifest(dir: &Path, bytes: &[u8]) -> Result<Manifest, CheckpointError> {
+    let malformed = |message: String| CheckpointError::Manifest {
+        dir: dir.to_path_buf(),
+        file: MANIFEST_FILE.to_string(),
+        message,
+    };
     // The version is checked before the layout, so a newer manifest is reported as a newer
     // version rather than as a parse error of fields this build does not know.
-    let value: Value = serde_json::from_slice(&bytes).map_err(|err| malformed(err.to_string()))?;
+    let value: Value = serde_json::from_slice(bytes).map_err(|err| malformed(err.to_string()))?;
     let version = value
         .get("format_version")
         .and_then(Value::as_u64)

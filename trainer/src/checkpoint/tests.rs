@@ -342,3 +342,173 @@ fn pytorch_loads_our_safetensors() {
         );
     }
 }
+
+/// A root on a fresh in-memory object store, and the store's top for direct inspection.
+fn remote_root() -> (CheckpointRoot, sgwam_dataset::StoreLocation) {
+    let store = sgwam_dataset::StoreLocation::in_memory("memory://checkpoints");
+    (CheckpointRoot::Remote(store.child("run")), store)
+}
+
+fn write_remote(
+    root: &CheckpointRoot,
+    step: u64,
+    tensors: &[(String, Tensor)],
+    loss: f64,
+) -> String {
+    let mut pending = root.begin(step).unwrap();
+    pending.tensors("online.safetensors", tensors).unwrap();
+    pending
+        .json("trainer_state.json", &json!({ "step": step, "loss": loss }))
+        .unwrap();
+    pending.bytes("tokenizer.json", b"{\"model\": {}}").unwrap();
+    pending.commit().unwrap()
+}
+
+#[test]
+fn a_remote_round_trip_is_bit_exact_through_a_temporary_copy() {
+    let (root, store) = remote_root();
+    let online = sample_tensors(3);
+    let url = write_remote(&root, 3, &online, 0.5);
+    assert_eq!(url, "memory://checkpoints/run/step-00000003");
+    assert_eq!(
+        store.list("run").unwrap(),
+        [
+            "run/step-00000003/manifest.json",
+            "run/step-00000003/online.safetensors",
+            "run/step-00000003/tokenizer.json",
+            "run/step-00000003/trainer_state.json",
+        ]
+    );
+    assert_eq!(root.steps().unwrap(), [3]);
+    // (`open_checkpoint` by URL needs a store a URL reaches: the S3 tests of tests/ use it.)
+    let checkpoint = root.read(3).unwrap();
+    assert_eq!(
+        (checkpoint.step, checkpoint.location.as_str()),
+        (3, url.as_str())
+    );
+    let read = checkpoint.tensor_map("online.safetensors").unwrap();
+    for (name, tensor) in &online {
+        assert_eq!(raw_bytes(&read[name]), raw_bytes(tensor), "{name}");
+    }
+    let tokenizer = checkpoint.file_path("tokenizer.json").unwrap();
+    assert_eq!(std::fs::read(&tokenizer).unwrap(), b"{\"model\": {}}");
+    let copy = checkpoint.dir.clone();
+    let clone = checkpoint.clone();
+    drop(checkpoint);
+    assert!(copy.is_dir(), "a clone keeps the copy");
+    drop(clone);
+    assert!(
+        !copy.exists(),
+        "the temporary copy is removed with the checkpoint"
+    );
+}
+
+#[test]
+fn a_remote_step_without_its_manifest_is_absent_until_removed_as_stale() {
+    let (root, store) = remote_root();
+    write_remote(&root, 1, &sample_tensors(1), 1.0);
+    write_remote(&root, 2, &sample_tensors(2), 1.0);
+    // An upload that stopped before its manifest.
+    store.delete("run/step-00000002/manifest.json").unwrap();
+    assert_eq!(root.steps().unwrap(), [1]);
+    assert_eq!(root.latest_valid().unwrap().unwrap().step, 1);
+    let err = root.read(2).unwrap_err().to_string();
+    assert!(
+        err.contains("memory://checkpoints/run/step-00000002") && err.contains("no manifest.json"),
+        "{err}"
+    );
+    assert_eq!(root.remove_stale().unwrap(), ["step-00000002"]);
+    assert!(store.list("run/step-00000002").unwrap().is_empty());
+    assert_eq!(root.steps().unwrap(), [1]);
+}
+
+#[test]
+fn a_damaged_remote_checkpoint_is_refused_by_its_url_and_skipped() {
+    let (root, store) = remote_root();
+    write_remote(&root, 1, &sample_tensors(1), 1.0);
+    write_remote(&root, 2, &sample_tensors(2), 1.0);
+    let file = "run/step-00000002/online.safetensors";
+    let mut bytes = store.get(file).unwrap().unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x40;
+    store.put(file, bytes).unwrap();
+    let err = root.read(2).unwrap_err().to_string();
+    assert!(
+        err.contains("memory://checkpoints/run/step-00000002")
+            && err.contains("online.safetensors is corrupted"),
+        "{err}"
+    );
+    assert_eq!(root.latest_valid().unwrap().unwrap().step, 1);
+    store.delete(file).unwrap();
+    let err = root.read(2).unwrap_err().to_string();
+    assert!(
+        err.contains("listed in the manifest but does not exist"),
+        "{err}"
+    );
+}
+
+#[test]
+fn remote_retention_removes_whole_checkpoints_and_a_rewrite_replaces_one() {
+    let (root, store) = remote_root();
+    let policy = RetentionPolicy {
+        keep_last: 2,
+        keep_best: Some(KeepBest {
+            metric: "loss".into(),
+            goal: MetricGoal::Minimize,
+            count: 1,
+        }),
+    };
+    let loss_of = |step: u64| {
+        let bytes = root.read_file(step, "trainer_state.json")?;
+        serde_json::from_slice::<serde_json::Value>(&bytes).ok()?["loss"].as_f64()
+    };
+    let mut removed = Vec::new();
+    for (step, loss) in [(1, 3.0), (2, 0.5), (3, 2.0), (4, 4.0), (5, 5.0)] {
+        write_remote(&root, step, &sample_tensors(step as i64), loss);
+        removed.extend(root.apply_retention(&policy, loss_of).unwrap());
+    }
+    assert_eq!(removed, [1, 3]);
+    assert_eq!(root.steps().unwrap(), [2, 4, 5]);
+    assert!(store.list("run/step-00000001").unwrap().is_empty());
+    assert!(store.list("run/step-00000003").unwrap().is_empty());
+
+    // A rewrite of step 5 with other contents and fewer files replaces it whole.
+    let mut pending = root.begin(5).unwrap();
+    let other = sample_tensors(50);
+    pending.tensors("online.safetensors", &other).unwrap();
+    pending.commit().unwrap();
+    assert_eq!(
+        store.list("run/step-00000005").unwrap(),
+        [
+            "run/step-00000005/manifest.json",
+            "run/step-00000005/online.safetensors"
+        ]
+    );
+    let read = root
+        .read(5)
+        .unwrap()
+        .tensor_map("online.safetensors")
+        .unwrap();
+    for (name, tensor) in &other {
+        assert_eq!(raw_bytes(&read[name]), raw_bytes(tensor), "{name}");
+    }
+}
+
+#[test]
+fn local_roots_and_urls_name_the_same_checkpoints() {
+    let dir = TempRoot::new("local-root");
+    let root = CheckpointRoot::open(&format!("file://{}", dir.0.display())).unwrap();
+    let url = write_remote(&root, 7, &sample_tensors(7), 1.0);
+    assert_eq!(url, format!("file://{}/step-00000007", dir.0.display()));
+    assert_eq!(root.steps().unwrap(), [7]);
+    assert_eq!(
+        open_checkpoint(&url).unwrap().dir,
+        dir.0.join("step-00000007")
+    );
+    let plain = CheckpointRoot::open(dir.0.to_str().unwrap()).unwrap();
+    assert_eq!(plain.latest_valid().unwrap().unwrap().step, 7);
+    assert_eq!(
+        std::fs::read(plain.read(7).unwrap().file_path("tokenizer.json").unwrap()).unwrap(),
+        b"{\"model\": {}}"
+    );
+}

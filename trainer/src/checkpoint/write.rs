@@ -106,6 +106,20 @@ impl CheckpointWriter {
         Ok(())
     }
 
+    /// Writes `bytes` unchanged as `file` (a `.json` must hold JSON: the reader checks it), for
+    /// documents that come as files, such as a backbone's tokenizer.
+    pub fn bytes(&mut self, file: &str, bytes: &[u8]) -> Result<(), CheckpointError> {
+        self.check_new_name(file, file_kind(file))?;
+        write_synced(&self.temp, file, bytes)?;
+        self.files.insert(file.to_string(), entry_of(bytes));
+        Ok(())
+    }
+
+    /// The step being written.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
     /// Writes the manifest and publishes the checkpoint as `<root>/step-N`, replacing an
     /// existing checkpoint of the same step. Returns the final directory.
     pub fn commit(mut self) -> Result<PathBuf, CheckpointError> {

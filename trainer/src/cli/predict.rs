@@ -13,9 +13,10 @@ use super::parse_device;
 
 #[derive(Debug, Args)]
 pub struct PredictArgs {
-    /// A checkpoint directory (`.../checkpoints/step-NNNNNNNN`) or an exported policy.
+    /// A checkpoint (`.../checkpoints/step-NNNNNNNN`) or an exported policy: a directory or
+    /// an object-store URL.
     #[arg(long)]
-    checkpoint: PathBuf,
+    checkpoint: String,
     /// Main view, then wrist view.
     #[arg(long, value_delimiter = ',', required = true)]
     images: Vec<PathBuf>,

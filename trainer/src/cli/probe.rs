@@ -6,16 +6,16 @@ use std::path::PathBuf;
 
 use clap::Args;
 
-use sgwam_trainer::checkpoint::read_checkpoint;
+use sgwam_trainer::checkpoint::open_checkpoint;
 use sgwam_trainer::train::probe::{ConditioningProbe, HeldOutStore};
 
 use super::parse_device;
 
 #[derive(Debug, Args)]
 pub struct ProbeArgs {
-    /// A checkpoint directory (`.../checkpoints/step-NNNNNNNN`).
+    /// A checkpoint (`.../checkpoints/step-NNNNNNNN`): a directory or an object-store URL.
     #[arg(long)]
-    checkpoint: PathBuf,
+    checkpoint: String,
     /// Probe on this store (held-out demonstrations) instead of the training data. Its
     /// actions are normalised with its own statistics.
     #[arg(long)]
@@ -40,7 +40,7 @@ pub struct ProbeArgs {
 
 pub fn run(args: ProbeArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
-    let checkpoint = read_checkpoint(&args.checkpoint)?;
+    let checkpoint = open_checkpoint(&args.checkpoint)?;
     let held_out = args.store.map(|url| HeldOutStore {
         url,
         teacher_cache: args.teacher_cache,

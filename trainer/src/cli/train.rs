@@ -1,5 +1,5 @@
 //! `sgwam-trainer train`: a single-process training run from a config file alone, with a
-//! progress bar, JSONL metrics and checkpoints.
+//! progress bar, JSONL metrics and checkpoints, in a local directory or on an object store.
 
 use std::path::PathBuf;
 
@@ -7,7 +7,8 @@ use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use sgwam_trainer::checkpoint::latest_valid;
+use sgwam_dataset::{StoreLocation, is_local_url};
+use sgwam_trainer::checkpoint::CheckpointRoot;
 use sgwam_trainer::collective::{TcpCollective, TcpCollectiveConfig};
 use sgwam_trainer::train::trainer::default_source;
 use sgwam_trainer::train::{JsonlSink, RunHooks, StepControl, StepMetrics, TrainConfig, Trainer};
@@ -20,9 +21,10 @@ pub struct TrainArgs {
     /// on generated demonstrations.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Run directory: metrics.jsonl, checkpoints/ and the resolved config.yaml.
+    /// Run directory: metrics.jsonl, checkpoints/ and the resolved config.yaml. A path or
+    /// `file://`, or an object-store URL (`s3://bucket/run`, with the build's features).
     #[arg(long, default_value = "runs/train")]
-    out: PathBuf,
+    out: String,
     /// Override train.total_steps.
     #[arg(long)]
     steps: Option<u64>,
@@ -72,23 +74,22 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         None => TrainConfig::demo().with_overrides(&overrides)?,
     };
     let device = parse_device(&args.device)?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
-    std::fs::write(
-        args.out.join("config.yaml"),
-        serde_yaml::to_string(&config)?,
+    let out = args.out.trim_end_matches('/');
+    write_run_file(
+        out,
+        "config.yaml",
+        serde_yaml::to_string(&config)?.into_bytes(),
     )?;
-    let checkpoints = args.out.join("checkpoints");
+    let checkpoints = CheckpointRoot::open(out)?.child("checkpoints");
 
     let mut trainer = build_trainer(&args, &config, device)?;
     if args.resume
-        && let Some(checkpoint) = latest_valid(&checkpoints)?
+        && let Some(checkpoint) = checkpoints.latest_valid()?
     {
         trainer.resume(&checkpoint)?;
         println!(
             "resumed from {} (step {})",
-            checkpoint.dir.display(),
-            checkpoint.step
+            checkpoint.location, checkpoint.step
         );
     }
     let parameters: i64 = trainer
@@ -122,26 +123,41 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         .expect("a valid template"),
     );
     let metrics_file = match args.rank {
-        0 => args.out.join("metrics.jsonl"),
-        rank => args.out.join(format!("metrics-rank{rank}.jsonl")),
+        0 => format!("{out}/metrics.jsonl"),
+        rank => format!("{out}/metrics-rank{rank}.jsonl"),
     };
-    let mut sink = JsonlSink::create(&metrics_file)?;
+    let mut sink = JsonlSink::open_url(&metrics_file)?;
     trainer.run(
         &mut sink,
         Some(&checkpoints),
         &mut ProgressHooks { bar: &bar },
     )?;
     bar.finish();
-    println!("metrics: {}", metrics_file.display());
-    if let Some(latest) = latest_valid(&checkpoints)? {
+    println!("metrics: {metrics_file}");
+    if let Some(step) = checkpoints.steps()?.last() {
         let parts = if config.model.kind.is_baseline() {
             "parameters + optimizer"
         } else {
             "online + EMA + optimizer"
         };
-        println!("checkpoint ({parts}): {}", latest.dir.display());
+        println!(
+            "checkpoint ({parts}): {}",
+            checkpoints.checkpoint_url(*step)
+        );
     }
     Ok(())
+}
+
+/// Writes `name` into the run directory `out` (a local directory, created if needed, or an
+/// object-store prefix).
+fn write_run_file(out: &str, name: &str, bytes: Vec<u8>) -> anyhow::Result<()> {
+    if is_local_url(out) {
+        let dir = PathBuf::from(out.strip_prefix("file://").unwrap_or(out));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join(name);
+        return std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()));
+    }
+    Ok(StoreLocation::open(out, false)?.put(name, bytes)?)
 }
 
 /// A single-process trainer, or one rank of a data-parallel run over the TCP collective.

@@ -149,7 +149,8 @@ pub struct SgWamPolicy {
 }
 
 impl SgWamPolicy {
-    /// Builds a policy on `device` with fresh heads and, if configured, a pretrained VLM.
+    /// Builds a policy on `device` with fresh heads and, if configured, a pretrained VLM (its
+    /// weights read once, here; the EMA pathway starts as their copy).
     pub fn new(config: &SgWamConfig, device: Device) -> Result<Self, ModelError> {
         let backbone = config.backbone_config()?;
         let policy = Self::build(config, backbone, device)?;
@@ -177,7 +178,9 @@ impl SgWamPolicy {
         }
     }
 
-    /// Builds a policy with freshly initialised parameters of a given backbone.
+    /// Builds a policy with freshly initialised parameters of a given backbone. Nothing is
+    /// read: a checkpoint's weights (or the pretrained ones, in [`Self::new`]) are loaded into
+    /// it afterwards.
     pub fn build(
         config: &SgWamConfig,
         backbone: Qwen3_5Config,
@@ -219,14 +222,6 @@ impl SgWamPolicy {
             ),
             predictor: WorldPredictor::new(&root / WORLD_PREDICTOR, &config.world_model),
         });
-        if let Some(dir) = &config.backbone.pretrained {
-            load_checkpoint_with_prefix(
-                &vs,
-                dir,
-                &format!("{VLM}."),
-                is_ignored_checkpoint_tensor,
-            )?;
-        }
         let ema = match config.world_model.enabled {
             true => Some(EmaTarget::new(config, &backbone, &vs, device)?),
             false => None,
@@ -415,8 +410,13 @@ impl SgWamPolicy {
     }
 
     /// Writes the deployed policy (online VLM + dynamics tokens + action expert) to `dir`:
-    /// `policy.safetensors` with HF-style names and `policy_config.json`.
-    pub fn export_deployed(&self, dir: &std::path::Path) -> Result<(), ModelError> {
+    /// `policy.safetensors` with HF-style names, `policy_config.json`, `backbone_config.json`
+    /// and, for a pretrained backbone, a copy of its `tokenizer` file (the checkpoint's).
+    pub fn export_deployed(
+        &self,
+        dir: &std::path::Path,
+        tokenizer: Option<&std::path::Path>,
+    ) -> Result<(), ModelError> {
         std::fs::create_dir_all(dir).map_err(|source| ModelError::Io {
             path: dir.to_path_buf(),
             source,
@@ -440,11 +440,10 @@ impl SgWamPolicy {
         let backbone = serde_json::to_string_pretty(&self.backbone).expect("a config serializes");
         let path = dir.join(DEPLOYED_BACKBONE_CONFIG);
         std::fs::write(&path, backbone).map_err(|source| ModelError::Io { path, source })?;
-        if let Some(pretrained) = &self.config.backbone.pretrained {
-            let tokenizer = pretrained.join("tokenizer.json");
-            std::fs::copy(&tokenizer, dir.join("tokenizer.json")).map_err(|source| {
+        if let Some(tokenizer) = tokenizer {
+            std::fs::copy(tokenizer, dir.join("tokenizer.json")).map_err(|source| {
                 ModelError::Io {
-                    path: tokenizer,
+                    path: tokenizer.to_path_buf(),
                     source,
                 }
             })?;

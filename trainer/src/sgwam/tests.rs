@@ -289,7 +289,7 @@ fn an_exported_policy_predicts_what_the_training_policy_predicts() {
     let policy = policy(&config);
     let batch = batch_for(&policy, &samples(&config, 1));
     let dir = std::env::temp_dir().join(format!("sgwam-export-{}", std::process::id()));
-    policy.export_deployed(&dir).unwrap();
+    policy.export_deployed(&dir, None).unwrap();
     let deployed = SgWamPolicy::load_deployed(&dir, Device::Cpu).unwrap();
     assert!(
         deployed.geometry.is_none() && deployed.world_model.is_none() && deployed.ema.is_none()

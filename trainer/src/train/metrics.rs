@@ -1,11 +1,16 @@
-//! Per-step metrics as structured records, and the sinks that receive them: JSON lines on
-//! disk and in memory now; the worker adds one that batches them to the coordinator.
+//! Per-step metrics as structured records, and the sinks that receive them: JSON lines (on
+//! disk or an object store) and in memory; the worker adds one that batches them to the
+//! coordinator.
 
 use std::collections::BTreeMap;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
+use anyhow::Context;
 use serde::{Deserialize, Serialize};
+use sgwam_dataset::{StoreLocation, is_local_url};
+
+use crate::checkpoint::LocalCopy;
 
 /// Everything the loop knows about one optimizer step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -66,9 +71,20 @@ pub trait MetricsSink {
 /// Appends one JSON object per step to a file.
 pub struct JsonlSink {
     file: std::io::BufWriter<std::fs::File>,
+    upload: Option<Upload>,
+}
+
+/// Where the lines of a sink on an object store go: the local file is uploaded whole at every
+/// flush (an object cannot be appended to), so the object always holds complete lines.
+struct Upload {
+    store: StoreLocation,
+    name: String,
+    local: PathBuf,
+    _staging: LocalCopy,
 }
 
 impl JsonlSink {
+    /// Appends to the local file `path` (created with its directory).
     pub fn create(path: &Path) -> anyhow::Result<Self> {
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent)?;
@@ -76,10 +92,38 @@ impl JsonlSink {
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
-            .open(path)?;
+            .open(path)
+            .with_context(|| format!("opening {}", path.display()))?;
         Ok(Self {
             file: std::io::BufWriter::new(file),
+            upload: None,
         })
+    }
+
+    /// Appends to the file at `url`: a local path, `file://`, or an object on an object store
+    /// (its earlier lines are kept, so a resumed run continues the file).
+    pub fn open_url(url: &str) -> anyhow::Result<Self> {
+        if is_local_url(url) {
+            return Self::create(Path::new(url.strip_prefix("file://").unwrap_or(url)));
+        }
+        let (parent, name) = url
+            .rsplit_once('/')
+            .filter(|(_, name)| !name.is_empty())
+            .with_context(|| format!("{url}: a metrics file URL must end in a file name"))?;
+        let store = StoreLocation::open(parent, false)?;
+        let staging = LocalCopy::new("metrics").context("staging the metrics file")?;
+        let local = staging.path().join(name);
+        if store.exists(name)? {
+            store.get_to_file(name, &local)?;
+        }
+        let mut sink = Self::create(&local)?;
+        sink.upload = Some(Upload {
+            store,
+            name: name.to_string(),
+            local,
+            _staging: staging,
+        });
+        Ok(sink)
     }
 }
 
@@ -92,6 +136,9 @@ impl MetricsSink for JsonlSink {
 
     fn flush(&mut self) -> anyhow::Result<()> {
         self.file.flush()?;
+        if let Some(upload) = &self.upload {
+            upload.store.put_file(&upload.name, &upload.local)?;
+        }
         Ok(())
     }
 }

@@ -25,8 +25,8 @@ use tch::{Device, Kind, Tensor};
 
 use super::config::DataConfig;
 use super::trainer::{
-    SampleSource, batch_builder, checkpoint_architecture, checkpoint_config, default_source,
-    load_policy_weights,
+    SampleSource, checkpoint_architecture, checkpoint_batch_builder, checkpoint_config,
+    default_source, load_policy_weights,
 };
 use crate::checkpoint::Checkpoint;
 use crate::sgwam::SgWamPolicy;
@@ -252,7 +252,7 @@ impl ConditioningProbe {
         );
         let (policy, config) = checkpoint_architecture(checkpoint, device)?;
         load_policy_weights(&policy, checkpoint)?;
-        let builder = batch_builder(&config, &policy)?;
+        let builder = checkpoint_batch_builder(checkpoint, &config, &policy)?;
         Ok(Self {
             policy,
             builder,

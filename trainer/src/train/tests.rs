@@ -8,9 +8,14 @@ use tch::{Device, Tensor};
 use super::config::TrainConfig;
 use super::metrics::MemorySink;
 use super::trainer::{ONLINE_FILE, SampleSource, Trainer, default_source};
-use crate::checkpoint::{latest_valid, read_checkpoint};
+use crate::checkpoint::{CheckpointRoot, latest_valid, open_checkpoint, read_checkpoint};
 use crate::sgwam::batch::TrainingSample;
 use crate::train::grad_sync::SingleProcess;
+
+/// The directory of a local checkpoint's `file://` URL.
+fn local_dir(url: &str) -> PathBuf {
+    PathBuf::from(url.strip_prefix("file://").expect("a local checkpoint"))
+}
 
 /// Always the same samples: for overfitting a fixed batch.
 struct FixedSource(Vec<TrainingSample>);
@@ -116,7 +121,9 @@ fn resuming_from_a_checkpoint_is_exact() {
     for _ in 0..3 {
         first.train_step().unwrap();
     }
-    first.save_checkpoint(&root).unwrap();
+    first
+        .save_checkpoint(&CheckpointRoot::local(&root))
+        .unwrap();
     drop(first);
     let mut resumed = Trainer::new(config, Device::Cpu).unwrap();
     resumed
@@ -141,9 +148,14 @@ fn a_corrupted_checkpoint_is_refused_and_latest_falls_back() {
     let root = scratch("corrupt");
     let mut trainer = Trainer::new(small_config(4), Device::Cpu).unwrap();
     trainer.train_step().unwrap();
-    let older = trainer.save_checkpoint(&root).unwrap();
+    let older = trainer
+        .save_checkpoint(&CheckpointRoot::local(&root))
+        .unwrap();
     trainer.train_step().unwrap();
-    let newer = trainer.save_checkpoint(&root).unwrap();
+    let newer = trainer
+        .save_checkpoint(&CheckpointRoot::local(&root))
+        .unwrap();
+    let (older, newer) = (local_dir(&older), local_dir(&newer));
     let file = newer.join(ONLINE_FILE);
     let mut bytes = std::fs::read(&file).unwrap();
     let middle = bytes.len() / 2;
@@ -255,7 +267,9 @@ fn retention_keeps_the_latest_and_the_best_checkpoints() {
     let mut trainer = Trainer::new(config, Device::Cpu).unwrap();
     let mut sink = MemorySink::default();
     let mut hooks = RetiredSteps::default();
-    trainer.run(&mut sink, Some(&root), &mut hooks).unwrap();
+    trainer
+        .run(&mut sink, Some(&CheckpointRoot::local(&root)), &mut hooks)
+        .unwrap();
     let best = sink
         .records
         .iter()
@@ -300,7 +314,7 @@ impl super::RunHooks for RetiredSteps {
     fn on_checkpoint(
         &mut self,
         step: u64,
-        _dir: &std::path::Path,
+        _url: &str,
         _metrics: &crate::train::StepMetrics,
         retired: &[u64],
     ) -> anyhow::Result<()> {
@@ -357,7 +371,9 @@ fn bf16_training_follows_fp32_and_resumes_exactly() {
         assert_eq!(tensor.kind(), tch::Kind::Float, "EMA master {name}");
     }
     straight.train_step().unwrap();
-    straight.save_checkpoint(&root).unwrap();
+    straight
+        .save_checkpoint(&CheckpointRoot::local(&root))
+        .unwrap();
     for _ in 0..2 {
         straight.train_step().unwrap();
     }
@@ -391,7 +407,12 @@ fn the_probe_scores_what_training_scores_and_each_swap_reaches_the_model() {
     let mut trainer = Trainer::new(config.clone(), Device::Cpu).unwrap();
     trainer.train_step().unwrap();
     trainer.train_step().unwrap();
-    let checkpoint = read_checkpoint(&trainer.save_checkpoint(&dir).unwrap()).unwrap();
+    let checkpoint = open_checkpoint(
+        &trainer
+            .save_checkpoint(&CheckpointRoot::local(&dir))
+            .unwrap(),
+    )
+    .unwrap();
     let samples = default_source(&config, 0, 1)
         .unwrap()
         .next_batch(4)

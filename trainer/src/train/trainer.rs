@@ -5,7 +5,6 @@
 //! RNG state is a function of the step and an exact resume needs only the step number.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
@@ -22,9 +21,10 @@ use super::phases::PhaseTimer;
 use super::prefetch::DataPipeline;
 use super::store_source::StoreSource;
 use crate::baselines::{BaselineBatchBuilder, BaselinePolicy, PolicyKind};
-use crate::checkpoint::{Checkpoint, CheckpointWriter, apply_retention};
+use crate::checkpoint::{Checkpoint, CheckpointRoot};
 use crate::optim::{AdamW, LrSchedule, ParamGroup, clip_grad_norm};
 use crate::preprocess::{ImageProcessorConfig, QwenTokenizer, smart_resize};
+use crate::qwen3_5::Qwen3_5Config;
 use crate::qwen3_5::checkpointing::Recompute;
 use crate::sgwam::batch::{BatchBuilder, TrainingSample};
 use crate::sgwam::policy::{ACTION_EXPERT, DYNAMICS_TOKENS, VLM};
@@ -36,6 +36,12 @@ pub const EMA_FILE: &str = "ema.safetensors";
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 pub const STATE_FILE: &str = "trainer_state.json";
 pub const CONFIG_FILE: &str = "config.json";
+/// The VLM's architecture (SG-WAM), so a checkpoint builds its model without the backbone's
+/// original folder.
+pub const BACKBONE_CONFIG_FILE: &str = "backbone_config.json";
+/// The pretrained backbone's tokenizer, copied unchanged (absent for the byte-level one of
+/// the small presets, which is embedded).
+pub const TOKENIZER_FILE: &str = "tokenizer.json";
 
 /// A source of training samples whose position can be saved and restored exactly. `Send`,
 /// so that it can read ahead on the prefetch thread ([`super::prefetch`]).
@@ -82,12 +88,12 @@ pub trait RunHooks {
         StepControl::Continue
     }
 
-    /// A checkpoint was committed at `dir`; `retired` are the steps whose checkpoints
-    /// retention then deleted.
+    /// A checkpoint was committed at `url` (`file://…` for a local root); `retired` are the
+    /// steps whose checkpoints retention then deleted.
     fn on_checkpoint(
         &mut self,
         _step: u64,
-        _dir: &Path,
+        _url: &str,
         _metrics: &StepMetrics,
         _retired: &[u64],
     ) -> anyhow::Result<()> {
@@ -379,11 +385,12 @@ impl Trainer {
 
     /// Trains until `train.total_steps` (or until `hooks` asks to stop), writing a
     /// checkpoint every `checkpoint_every` steps and at the end when `checkpoint_root` is
-    /// given (rank 0 only).
+    /// given (rank 0 only). The sink is flushed at every checkpoint, so the metrics of the
+    /// steps a checkpoint holds are stored with it.
     pub fn run(
         &mut self,
         sink: &mut dyn MetricsSink,
-        checkpoint_root: Option<&Path>,
+        checkpoint_root: Option<&CheckpointRoot>,
         hooks: &mut dyn RunHooks,
     ) -> anyhow::Result<RunOutcome> {
         let every = self.config.train.checkpoint_every;
@@ -398,13 +405,14 @@ impl Trainer {
                 && self.sync.rank() == 0
                 && (last || (every > 0 && self.step % every == 0))
             {
-                let dir = self.save_checkpoint(root)?;
-                tracing::info!(step = self.step, dir = %dir.display(), "checkpoint written");
+                let url = self.save_checkpoint(root)?;
+                tracing::info!(step = self.step, %url, "checkpoint written");
                 // The new checkpoint is reported even when retention fails, then the error.
                 let retired = self.retire_checkpoints(root);
                 let retired_steps = retired.as_deref().unwrap_or(&[]);
-                hooks.on_checkpoint(self.step, &dir, &metrics, retired_steps)?;
+                hooks.on_checkpoint(self.step, &url, &metrics, retired_steps)?;
                 retired?;
+                sink.flush()?;
             }
             if control == StepControl::Stop {
                 sink.flush()?;
@@ -416,9 +424,10 @@ impl Trainer {
     }
 
     /// Writes online and EMA parameters, optimizer state, trainer state and config as one
-    /// atomic checkpoint directory under `root`.
-    pub fn save_checkpoint(&self, root: &Path) -> anyhow::Result<PathBuf> {
-        let mut writer = CheckpointWriter::begin(root, self.step)?;
+    /// atomic checkpoint under `root`, with what serving needs besides (the backbone's
+    /// architecture and tokenizer), and returns its URL.
+    pub fn save_checkpoint(&self, root: &CheckpointRoot) -> anyhow::Result<String> {
+        let mut writer = root.begin(self.step)?;
         writer.tensors(ONLINE_FILE, &sorted(self.policy.variables()))?;
         if let Some(ema) = self.policy.ema_tensors() {
             writer.tensors(EMA_FILE, &sorted(ema))?;
@@ -426,16 +435,26 @@ impl Trainer {
         writer.tensors(OPTIMIZER_FILE, &self.optimizer.state_tensors())?;
         writer.json(STATE_FILE, &self.state())?;
         writer.json(CONFIG_FILE, &self.config)?;
+        if let Policy::SgWam(policy) = &self.policy {
+            writer.json(BACKBONE_CONFIG_FILE, &policy.backbone)?;
+            if let Some(dir) = &self.config.model.backbone.pretrained {
+                let path = dir.join(TOKENIZER_FILE);
+                let bytes = std::fs::read(&path)
+                    .with_context(|| format!("reading the backbone's {}", path.display()))?;
+                writer.bytes(TOKENIZER_FILE, &bytes)?;
+            }
+        }
         Ok(writer.commit()?)
     }
 
     /// Applies `train.checkpoint_retention` under `root` after a commit; returns the steps
     /// it deleted.
-    fn retire_checkpoints(&self, root: &Path) -> anyhow::Result<Vec<u64>> {
+    fn retire_checkpoints(&self, root: &CheckpointRoot) -> anyhow::Result<Vec<u64>> {
         let policy = &self.config.train.checkpoint_retention;
         let metric = policy.keep_best.as_ref().map(|best| best.metric.as_str());
-        let removed = apply_retention(root, policy, |dir| {
-            metric.and_then(|name| checkpoint_metric(dir, name))
+        let removed = root.apply_retention(policy, |step| {
+            let name = metric?;
+            checkpoint_metric(&root.read_file(step, STATE_FILE)?, name)
         })?;
         if !removed.is_empty() {
             tracing::info!(?removed, "retired checkpoints");
@@ -450,11 +469,11 @@ impl Trainer {
         if saved.model != self.config.model {
             bail!(
                 "{} was written by a different model configuration",
-                checkpoint.dir.display()
+                checkpoint.location
             );
         }
         let state: TrainerState = serde_json::from_value(checkpoint.json(STATE_FILE)?)
-            .with_context(|| format!("{}: trainer_state.json", checkpoint.dir.display()))?;
+            .with_context(|| format!("{}: {STATE_FILE}", checkpoint.location))?;
         match &self.policy {
             Policy::SgWam(policy) => load_policy_weights(policy, checkpoint)?,
             Policy::Baseline(policy) => copy_into(
@@ -490,25 +509,78 @@ impl Trainer {
 /// embedded byte-level one of the small presets.
 pub fn batch_builder(config: &TrainConfig, policy: &SgWamPolicy) -> anyhow::Result<BatchBuilder> {
     let tokenizer = match &config.model.backbone.pretrained {
-        Some(dir) => QwenTokenizer::from_file(&dir.join("tokenizer.json"))?,
+        Some(dir) => QwenTokenizer::from_file(&dir.join(TOKENIZER_FILE))?,
         None => QwenTokenizer::byte_level(),
     };
-    Ok(BatchBuilder {
+    Ok(builder_with(tokenizer, config, policy))
+}
+
+/// The batch builder of a checkpoint's policy, with the checkpoint's own tokenizer.
+pub fn checkpoint_batch_builder(
+    checkpoint: &Checkpoint,
+    config: &TrainConfig,
+    policy: &SgWamPolicy,
+) -> anyhow::Result<BatchBuilder> {
+    Ok(builder_with(
+        checkpoint_tokenizer(checkpoint, config)?,
+        config,
+        policy,
+    ))
+}
+
+fn builder_with(
+    tokenizer: QwenTokenizer,
+    config: &TrainConfig,
+    policy: &SgWamPolicy,
+) -> BatchBuilder {
+    BatchBuilder {
         tokenizer,
         image_config: ImageProcessorConfig::default(),
         image_token_id: policy.backbone.image_token_id,
         teacher_dim: config.model.geometry.teacher_dim,
+    }
+}
+
+/// The tokenizer a checkpoint was trained with: the copy it holds of a pretrained backbone's,
+/// else the byte-level one of the small presets. A checkpoint written before checkpoints held
+/// their tokenizer falls back to the backbone's folder.
+pub fn checkpoint_tokenizer(
+    checkpoint: &Checkpoint,
+    config: &TrainConfig,
+) -> anyhow::Result<QwenTokenizer> {
+    Ok(match checkpoint_tokenizer_file(checkpoint, config)? {
+        Some(path) => QwenTokenizer::from_file(&path)?,
+        None => QwenTokenizer::byte_level(),
     })
+}
+
+/// The `tokenizer.json` of a checkpoint's policy (see [`checkpoint_tokenizer`]); `None` for
+/// the embedded byte-level tokenizer.
+pub fn checkpoint_tokenizer_file(
+    checkpoint: &Checkpoint,
+    config: &TrainConfig,
+) -> anyhow::Result<Option<std::path::PathBuf>> {
+    if checkpoint.has_file(TOKENIZER_FILE) {
+        return Ok(Some(checkpoint.file_path(TOKENIZER_FILE)?));
+    }
+    Ok(config
+        .model
+        .backbone
+        .pretrained
+        .as_ref()
+        .map(|dir| dir.join(TOKENIZER_FILE)))
 }
 
 /// The training config a checkpoint was written under.
 pub fn checkpoint_config(checkpoint: &Checkpoint) -> anyhow::Result<TrainConfig> {
     serde_json::from_value(checkpoint.json(CONFIG_FILE)?)
-        .with_context(|| format!("{}: {CONFIG_FILE}", checkpoint.dir.display()))
+        .with_context(|| format!("{}: {CONFIG_FILE}", checkpoint.location))
 }
 
 /// The architecture a checkpoint was trained with, built with fresh weights, and its config.
-/// The checkpoint holds the VLM's weights, so the original backbone is not read.
+/// The checkpoint holds the VLM's weights and architecture, so the original backbone's folder
+/// is not read (only a checkpoint written before checkpoints held `backbone_config.json`
+/// reads the folder's `config.json`).
 pub fn checkpoint_architecture(
     checkpoint: &Checkpoint,
     device: Device,
@@ -517,11 +589,19 @@ pub fn checkpoint_architecture(
     if config.model.kind.is_baseline() {
         bail!(
             "{} holds a {} baseline, not an SG-WAM policy (serve or evaluate it instead)",
-            checkpoint.dir.display(),
+            checkpoint.location,
             config.model.kind.name()
         );
     }
-    let backbone = config.model.backbone_config()?;
+    let backbone = if checkpoint.has_file(BACKBONE_CONFIG_FILE) {
+        let path = checkpoint.file_path(BACKBONE_CONFIG_FILE)?;
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("{}: {BACKBONE_CONFIG_FILE}", checkpoint.location))?;
+        Qwen3_5Config::from_json_str(&text)
+            .with_context(|| format!("{}: {BACKBONE_CONFIG_FILE}", checkpoint.location))?
+    } else {
+        config.model.backbone_config()?
+    };
     let policy = SgWamPolicy::build(&config.model, backbone, device)?;
     Ok((policy, config))
 }
@@ -723,11 +803,10 @@ fn mark(phases: &mut Option<PhaseTimer>, phase: &'static str) {
     }
 }
 
-/// The value of metric `name` recorded in a checkpoint's trainer state (its last step's
-/// metrics); None when the file is missing or damaged or the metric was not logged.
-pub fn checkpoint_metric(dir: &Path, name: &str) -> Option<f64> {
-    let text = std::fs::read_to_string(dir.join(STATE_FILE)).ok()?;
-    let state: TrainerState = serde_json::from_str(&text).ok()?;
+/// The value of metric `name` in a checkpoint's trainer state (`trainer_state.json`: its last
+/// step's metrics); None when the file is damaged or the metric was not logged.
+pub fn checkpoint_metric(trainer_state: &[u8], name: &str) -> Option<f64> {
+    let state: TrainerState = serde_json::from_slice(trainer_state).ok()?;
     state
         .last_metrics?
         .scalars()
