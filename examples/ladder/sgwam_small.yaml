@@ -31,6 +31,8 @@ train:
   batch_size: 64
   seed: 0
   checkpoint_every: 2000
+  # Batches built at once: one takes ~4x the model step on an H200 (docs/measurements.md).
+  prefetch_batches: 6
 data:
   kind: store
   url: runs/ladder/store

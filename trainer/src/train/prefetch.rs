@@ -1,13 +1,17 @@
 //! The data pipeline in front of the training step: samples from the source, preprocessed
 //! into a batch (resize, patches, tokens), pinned, then copied to the device.
 //!
-//! With `train.prefetch_batches > 0` a thread of its own reads and preprocesses up to that
-//! many batches ahead, so the training thread only waits for the host-to-device copy (on a
-//! GPU, preprocessing on the training thread cost 118–153 ms a step, a third of it). The
-//! batches and their order are the same as without it: the thread owns the source and
-//! walks it in order. The resume cursor is the one after the last batch *handed out*, not
+//! With `train.prefetch_batches > 0` a thread of its own reads samples and that many batches
+//! are preprocessed at once, each on a thread of its own, so the training thread only waits
+//! for the host-to-device copy. Reading is sequential and building is not because building is
+//! the expensive part: the small SG-WAM's model step takes 77 ms at batch 64 on an H200 and
+//! building its batch (four images a sample resized, normalised, patchified and pinned) 320
+//! ms, so one builder would leave the device idle four fifths of the time. The batches and
+//! their order are the same as without it: the thread owns the source, walks it in order,
+//! and hands the built batches out in the order they were read. The resume cursor is the one after the last batch *handed out*, not
 //! after the last one read ahead, so a checkpoint never skips the prefetched batches.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
@@ -17,6 +21,7 @@ use tch::Device;
 
 use super::model::{ModelBatch, ModelBatchBuilder};
 use super::trainer::SampleSource;
+use crate::sgwam::batch::TrainingSample;
 
 /// A source that can move to the prefetch thread.
 pub type SendSource = Box<dyn SampleSource + Send>;
@@ -111,12 +116,14 @@ impl DataPipeline {
         let Worker::Idle(source) = std::mem::replace(&mut self.worker, Worker::Switching) else {
             unreachable!("start runs only when idle")
         };
-        let (sender, batches) = sync_channel(self.depth);
+        // `depth` batches building and one waiting: as many ahead as one builder and a
+        // channel of `depth` kept.
+        let (sender, batches) = sync_channel(1);
         let builder = Arc::clone(&self.builder);
-        let (batch_size, device) = (self.batch_size, self.device);
+        let (batch_size, depth, device) = (self.batch_size, self.depth, self.device);
         let thread = std::thread::Builder::new()
             .name("sgwam-prefetch".into())
-            .spawn(move || read_ahead(source, &builder, batch_size, device, &sender))
+            .spawn(move || read_ahead(source, builder, batch_size, depth, device, &sender))
             .expect("spawning the prefetch thread");
         self.worker = Worker::Running { batches, thread };
     }
@@ -151,22 +158,61 @@ impl Drop for DataPipeline {
     }
 }
 
-/// The prefetch thread: prepares batches in order until the channel closes or a batch
-/// fails (the error goes to the training thread, which ends the run with it).
+/// The prefetch thread: reads batches in order and builds up to `depth` of them at once,
+/// handing them out in the order they were read, until the channel closes or a batch fails
+/// (the error goes to the training thread, which ends the run with it).
 fn read_ahead(
     mut source: SendSource,
-    builder: &ModelBatchBuilder,
+    builder: Arc<ModelBatchBuilder>,
     batch_size: usize,
+    depth: usize,
     device: Device,
     sender: &SyncSender<anyhow::Result<PreparedBatch>>,
 ) -> SendSource {
+    let mut building: VecDeque<JoinHandle<anyhow::Result<PreparedBatch>>> = VecDeque::new();
     loop {
-        let prepared = prepare(source.as_mut(), builder, batch_size, device);
-        let failed = prepared.is_err();
-        if sender.send(prepared).is_err() || failed {
-            return source;
+        let samples = match source.next_batch(batch_size) {
+            Ok(samples) => samples,
+            Err(err) => {
+                // The batches read before the failure go out first, in order.
+                for handle in building.drain(..) {
+                    if sender.send(joined(handle)).is_err() {
+                        return source;
+                    }
+                }
+                let _ = sender.send(Err(err));
+                return source;
+            }
+        };
+        let cursor = source.cursor();
+        let builder = Arc::clone(&builder);
+        let handle = std::thread::Builder::new()
+            .name("sgwam-batch".into())
+            .spawn(move || build(&builder, samples, cursor, device))
+            .expect("spawning a batch-building thread");
+        building.push_back(handle);
+        if building.len() >= depth.max(1) {
+            let prepared = joined(building.pop_front().expect("a batch is building"));
+            let failed = prepared.is_err();
+            if sender.send(prepared).is_err() || failed {
+                return source;
+            }
         }
     }
+}
+
+/// A building thread's batch, or its panic as an error.
+fn joined(handle: JoinHandle<anyhow::Result<PreparedBatch>>) -> anyhow::Result<PreparedBatch> {
+    handle.join().unwrap_or_else(|panic| {
+        let message = panic
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| panic.downcast_ref::<&str>().copied())
+            .unwrap_or("no message");
+        Err(anyhow::anyhow!(
+            "a batch-building thread panicked: {message}"
+        ))
+    })
 }
 
 fn prepare(
@@ -176,6 +222,16 @@ fn prepare(
     device: Device,
 ) -> anyhow::Result<PreparedBatch> {
     let samples = source.next_batch(batch_size)?;
+    build(builder, samples, source.cursor(), device)
+}
+
+/// Preprocesses `samples` into a batch on the host, pinned when `device` is a GPU.
+fn build(
+    builder: &ModelBatchBuilder,
+    samples: Vec<TrainingSample>,
+    cursor: serde_json::Value,
+    device: Device,
+) -> anyhow::Result<PreparedBatch> {
     let mut batch = builder
         .build(&samples, Device::Cpu)
         .context("preparing a training batch")?;
@@ -185,7 +241,7 @@ fn prepare(
     Ok(PreparedBatch {
         batch,
         samples: samples.len(),
-        cursor: source.cursor(),
+        cursor,
     })
 }
 
@@ -280,6 +336,19 @@ mod tests {
         }
         fn restore(&mut self, _: &serde_json::Value) -> anyhow::Result<()> {
             Ok(())
+        }
+    }
+
+    /// Batches built side by side still come out in the order they were read.
+    #[test]
+    fn batches_built_at_once_come_out_in_order() {
+        let mut plain = pipeline(Box::new(source()), 0);
+        let mut wide = pipeline(Box::new(source()), 4);
+        for _ in 0..7 {
+            let (a, _) = plain.next_batch().unwrap();
+            let (b, _) = wide.next_batch().unwrap();
+            assert_eq!(fingerprint(&a), fingerprint(&b));
+            assert_eq!(plain.cursor(), wide.cursor());
         }
     }
 
