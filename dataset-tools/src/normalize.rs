@@ -13,17 +13,9 @@ use crate::stats::FeatureStats;
 /// Index of the gripper in a 7-D action; never normalized.
 pub const GRIPPER_DIM: usize = 6;
 
-/// How actions (and, if enabled, states) are mapped to the model's range.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-pub enum Normalization {
-    /// `2 (x - min) / (max - min) - 1`.
-    #[default]
-    #[serde(rename = "minmax", alias = "min_max")]
-    MinMax,
-    /// `clip(2 (x - q01) / (q99 - q01) - 1, -1, 1)`.
-    #[serde(rename = "q01q99", alias = "q01_q99", alias = "quantiles")]
-    Q01Q99,
-}
+/// How actions (and, if enabled, states) are mapped to the model's range; a training
+/// config's `data.normalization`.
+pub use sgwam_config::data::Normalization;
 
 /// Bounds per dimension plus the mode: everything inference needs to undo the mapping.
 /// Serializable so the trainer can save it beside a checkpoint.

@@ -45,6 +45,17 @@ pub enum ModelError {
     Torch(#[from] tch::TchError),
 }
 
+impl From<sgwam_config::ConfigError> for ModelError {
+    fn from(error: sgwam_config::ConfigError) -> Self {
+        match error {
+            sgwam_config::ConfigError::Io { path, source } => ModelError::Io { path, source },
+            sgwam_config::ConfigError::Invalid { file, key, message } => {
+                ModelError::Config { file, key, message }
+            }
+        }
+    }
+}
+
 impl ModelError {
     /// A config value that is wrong, named by its key path (e.g. `model.world_model.lambda`).
     pub fn invalid_config(key: &str, message: impl Into<String>) -> Self {

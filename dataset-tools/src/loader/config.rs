@@ -61,24 +61,8 @@ pub enum LoaderViews {
     None,
 }
 
-/// Training-time image augmentation.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct AugmentationConfig {
-    /// Colour jitter (brightness, contrast, saturation), the same for `V_t` and `V_{t+Delta}`.
-    pub photometric: bool,
-    /// Maximum relative brightness change, e.g. 0.2 = x[0.8, 1.2].
-    pub brightness: f32,
-    pub contrast: f32,
-    pub saturation: f32,
-    /// Random crops (then resized back): always for the wrist view when on.
-    pub spatial: bool,
-    /// Side of the crop relative to the image (openvla's 0.9 area is ~0.95 side).
-    pub crop_scale: f32,
-    /// Whether the main view may be cropped too. Must stay `false` while the geometry loss
-    /// uses cached teacher features: they describe the uncropped frame.
-    pub main_view_spatial_allowed: bool,
-}
+/// Training-time image augmentation; a training config's `data.augmentation`.
+pub use sgwam_config::data::AugmentationConfig;
 
 impl Default for LoaderConfig {
     fn default() -> Self {
@@ -99,20 +83,6 @@ impl Default for LoaderConfig {
             augmentation: AugmentationConfig::default(),
             teacher_cache: None,
             teacher_sha256: None,
-        }
-    }
-}
-
-impl Default for AugmentationConfig {
-    fn default() -> Self {
-        AugmentationConfig {
-            photometric: false,
-            brightness: 0.2,
-            contrast: 0.2,
-            saturation: 0.2,
-            spatial: false,
-            crop_scale: 0.95,
-            main_view_spatial_allowed: false,
         }
     }
 }
@@ -144,13 +114,9 @@ impl LoaderConfig {
         {
             return Err(DatasetError::config("image_size", "must be non-zero"));
         }
-        let crop = self.augmentation.crop_scale;
-        if !(0.5..=1.0).contains(&crop) {
-            return Err(DatasetError::config(
-                "augmentation.crop_scale",
-                "must be in [0.5, 1]",
-            ));
-        }
+        self.augmentation.validate().map_err(|(field, message)| {
+            DatasetError::config(format!("augmentation.{field}"), message)
+        })?;
         if self.teacher_cache.is_some()
             && self.augmentation.spatial
             && self.augmentation.main_view_spatial_allowed

@@ -178,7 +178,7 @@ impl AdamW {
             let implementation = self
                 .config
                 .implementation
-                .resolve(device.unwrap_or(tch::Device::Cpu));
+                .resolve(device.is_some_and(|device| device.is_cuda()));
             if implementation == AdamWImplementation::Fused {
                 fused_group_update(&mut group.params, hyper)?;
                 continue;
@@ -590,16 +590,10 @@ mod tests {
     #[test]
     fn auto_picks_the_fused_kernel_only_on_a_gpu() {
         let auto = AdamWImplementation::Auto;
-        assert_eq!(
-            auto.resolve(tch::Device::Cpu),
-            AdamWImplementation::PerParameter
-        );
-        assert_eq!(
-            auto.resolve(tch::Device::Cuda(0)),
-            AdamWImplementation::Fused
-        );
+        assert_eq!(auto.resolve(false), AdamWImplementation::PerParameter);
+        assert_eq!(auto.resolve(true), AdamWImplementation::Fused);
         let per = AdamWImplementation::PerParameter;
-        assert_eq!(per.resolve(tch::Device::Cuda(0)), per);
+        assert_eq!(per.resolve(true), per);
         let config: AdamWConfig = serde_json::from_str(r#"{"implementation": "fused"}"#).unwrap();
         assert_eq!(config.implementation, AdamWImplementation::Fused);
         assert!(serde_json::from_str::<AdamWConfig>(r#"{"implementation": "apex"}"#).is_err());

@@ -65,6 +65,8 @@ pub enum OptimError {
     #[error("optimizer state `{name}`: {message}")]
     StateValue { name: String, message: String },
     #[error(transparent)]
+    InvalidConfig(#[from] sgwam_config::ConfigError),
+    #[error(transparent)]
     Aten(#[from] crate::aten_ext::AtenError),
     #[error(transparent)]
     Torch(#[from] tch::TchError),

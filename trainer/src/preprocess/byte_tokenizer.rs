@@ -7,15 +7,11 @@ use serde_json::{Value, json};
 /// transformers' `Qwen3_5Tokenizer` pre-tokenizer split pattern.
 pub const PRETOKENIZE_REGEX: &str = r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?[\p{L}\p{M}]+|\p{N}| ?[^\s\p{L}\p{M}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+";
 
-pub const ENDOFTEXT_ID: i64 = 256;
-pub const IM_START_ID: i64 = 257;
-pub const IM_END_ID: i64 = 258;
-pub const VISION_START_ID: i64 = 259;
-pub const VISION_END_ID: i64 = 260;
-pub const IMAGE_PAD_ID: i64 = 261;
-pub const VIDEO_PAD_ID: i64 = 262;
-/// Embedding rows of the tiny presets (the 263 ids rounded up to a multiple of 64).
-pub const VOCAB_SIZE: i64 = 320;
+/// The special-token ids, which the tiny presets' configs match (defined beside them).
+pub use sgwam_config::qwen3_5::byte_tokenizer::{
+    ENDOFTEXT_ID, IM_END_ID, IM_START_ID, IMAGE_PAD_ID, VIDEO_PAD_ID, VISION_END_ID,
+    VISION_START_ID, VOCAB_SIZE,
+};
 
 const SPECIAL_TOKENS: [(&str, i64); 7] = [
     ("<|endoftext|>", ENDOFTEXT_ID),

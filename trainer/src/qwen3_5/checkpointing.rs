@@ -13,31 +13,9 @@
 //!
 //! The blocks must compute the same values twice: they have no dropout or other randomness.
 
-use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
-/// Which activations the online forward keeps for the backward pass.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ActivationCheckpointing {
-    /// Keep every activation (fastest).
-    #[default]
-    Off,
-    /// Recompute the VLM's decoder layers.
-    Decoder,
-    /// Recompute the decoder layers and the vision tower's blocks.
-    DecoderAndVision,
-}
-
-impl ActivationCheckpointing {
-    pub fn decoder(self) -> bool {
-        self != Self::Off
-    }
-
-    pub fn vision(self) -> bool {
-        self == Self::DecoderAndVision
-    }
-}
+pub use sgwam_config::train::ActivationCheckpointing;
 
 type Deferred<'a> = Box<dyn FnOnce() + 'a>;
 
