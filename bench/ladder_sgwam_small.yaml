@@ -1,5 +1,6 @@
 # The ladder's small SG-WAM (examples/ladder/sgwam_small.yaml's model) on generated two-view
-# 128 px demonstrations with stand-in teacher features, for `sgwam-trainer bench --config`.
+# 128 px demonstrations with stand-in teacher features, for `sgwam-trainer bench --config`;
+# six batches built at once, as the ladder's config.
 model:
   kind: sgwam
   backbone: {preset: tiny-2d, embedding_init_std: 1.0}
@@ -14,6 +15,8 @@ model:
     heads: 4
     tau_sampling: {kind: beta, alpha: 1.5, beta: 1.0, s: 0.999}
     inference_noise_scale: 0.0
+train:
+  prefetch_batches: 6
 data:
   kind: synthetic
   episodes: 64
