@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""PyTorch reference of the SG-WAM training step, for the GPU-throughput comparison (issue #7).
+"""PyTorch reference of the SG-WAM training step, for the GPU-throughput comparison.
 
 The same model and step as the Rust trainer (`trainer/src/sgwam/`, `trainer/src/train/trainer.rs`),
 written the way a PyTorch user would write it, in eager mode:
