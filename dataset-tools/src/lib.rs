@@ -12,6 +12,13 @@
 //!   [`teacher_cache::CacheWriter`]); the trainer computes the features.
 //! - [`import`]: LIBERO HDF5 (feature `import-libero`) and LeRobot (features
 //!   `import-lerobot`, `import-lerobot-video`) importers.
+//! - [`sample`]: what the loader hands out ([`Sample`], [`Batch`]), plain data.
+//! - [`image`]: plain RGB8 images and the pixel operations the loader needs.
+//! - [`codec`]: how frames are encoded inside shards (PNG by default, JPEG, raw).
+//! - [`normalize`]: action and state normalisation and its inverse for inference.
+//! - [`stats`]: exact per-dimension action and state statistics, kept in the manifest.
+//! - [`rng`]: the deterministic generator behind epoch orders, augmentation and scenes.
+//! - [`error`]: [`DatasetError`], which names the store, shard, episode or file at fault.
 
 pub mod codec;
 pub mod error;

@@ -6,11 +6,24 @@
 //! - [`qwen3_5`]: the Qwen3.5 vision-language backbone with Hugging Face parameter names.
 //! - [`preprocess`]: images and instructions to model inputs, as transformers' processor.
 //! - [`weights`]: loading safetensors checkpoints (single file or sharded) by tensor name.
+//! - [`sgwam`]: SG-WAM itself: dynamics tokens, the geometry branch, the Self-Guided World
+//!   Predictor with its EMA target, the flow-matching action expert, the joint loss.
 //! - [`vggt`]: the frozen VGGT geometry teacher and the teacher-feature cache builder.
 //! - [`baselines`]: the positive controls (privileged-state MLP, pixel ResNet) the same
 //!   trainer, serving and evaluation run beside SG-WAM.
+//! - [`train`]: the training loop, its config (from `sgwam-config`), sample sources, the data
+//!   pipeline, metrics sinks, the `GradientSync` trait, the probe.
+//! - [`optim`]: AdamW with named parameter groups and exportable state, gradient clipping,
+//!   the warmup + cosine schedule.
+//! - [`collective`]: gradient all-reduce between data-parallel ranks: TCP for CPU workers,
+//!   NCCL for GPU workers.
+//! - [`checkpoint`]: checksummed checkpoints (online, EMA, optimizer, data cursor), local or on
+//!   an object store, and their retention.
+//! - [`serving`]: the deployed policy from a checkpoint or an export: training preprocessing
+//!   in, action chunks in the store's units out.
 //! - [`aten_ext`]: ATen functions tch does not bind (fused AdamW, `_foreach_*`, allocator
 //!   counters), compiled from `csrc/aten_ext.cpp`.
+//! - [`error`]: [`ModelError`], which names the file, key or tensor at fault.
 
 pub mod aten_ext;
 pub mod baselines;

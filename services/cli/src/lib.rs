@@ -6,6 +6,16 @@
 //!
 //! [`demo`] runs `sgwam demo` on a [`local_cluster`]: the real coordinator and worker binaries
 //! on loopback, the launcher the workspace tests use too.
+//!
+//! - [`client`]: the connection to the coordinator, with the bearer token on every call.
+//! - [`commands`], [`sweep_commands`]: the job and sweep subcommands, each a call or two and
+//!   a print.
+//! - [`job_file`], [`sweep_file`]: job and sweep files, YAML or JSON with the proto field names.
+//! - [`format`], [`sweep_format`]: tables for people; [`json`]: the `--json` documents.
+//! - [`outcome`]: the exit statuses of `wait` and `sweep wait`; [`output`]: standard output,
+//!   a closed pipe ending the command quietly.
+//! - [`demo`], [`demo_teacher`] (the demo's store and random-weight VGGT teacher, built by the
+//!   `sgwam-dataset` binary), [`local_cluster`].
 
 pub mod client;
 pub mod commands;

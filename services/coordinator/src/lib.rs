@@ -16,7 +16,10 @@
 //! - [`grpc`]: handlers that translate proto <-> domain and delegate; auth; RPC metrics.
 //! - [`sweep`]: sweeps (search spaces, trial scheduling, ASHA early stopping, their store and
 //!   loop); [`dashboard`]: the web page and its JSON API on the HTTP port.
-//! - [`server`], [`config`], [`telemetry`]: process wiring.
+//! - [`server`], [`config`], [`telemetry`]: process wiring; [`config_check`]: the
+//!   configuration as the process would start with it (`--check-config`).
+//! - [`error`]: the coordinator's error type, mapped to gRPC status codes in one place;
+//!   [`ids`]: the domain ids as newtypes.
 
 pub mod config;
 pub mod config_check;
