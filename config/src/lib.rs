@@ -13,6 +13,7 @@
 //!   sweep parameters.
 //! - [`job`]: a job of the job API (its `TrainingConfig` fields, URLs and overrides) resolved
 //!   into a checked [`TrainConfig`], with the one mapping from those fields to config paths.
+//! - [`error`]: [`ConfigError`], the file a config came from and its key at fault.
 //!
 //! Every struct denies unknown fields, and every error names its key by dotted path
 //! (`model.world_model.lambda`).
