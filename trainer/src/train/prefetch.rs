@@ -175,13 +175,13 @@ fn read_ahead(
             Ok(samples) => samples,
             Err(err) => {
                 // The batches read before the failure go out first, in order.
-                for handle in building.drain(..) {
+                while let Some(handle) = building.pop_front() {
                     if sender.send(joined(handle)).is_err() {
-                        return source;
+                        break;
                     }
                 }
                 let _ = sender.send(Err(err));
-                return source;
+                return settled(source, building);
             }
         };
         let cursor = source.cursor();
@@ -195,10 +195,22 @@ fn read_ahead(
             let prepared = joined(building.pop_front().expect("a batch is building"));
             let failed = prepared.is_err();
             if sender.send(prepared).is_err() || failed {
-                return source;
+                return settled(source, building);
             }
         }
     }
+}
+
+/// `source`, once every batch still building has finished: a builder left running could
+/// outlive the pipeline and, at exit, call into libtorch while it is torn down.
+fn settled(
+    source: SendSource,
+    building: VecDeque<JoinHandle<anyhow::Result<PreparedBatch>>>,
+) -> SendSource {
+    for handle in building {
+        let _ = handle.join();
+    }
+    source
 }
 
 /// A building thread's batch, or its panic as an error.
@@ -299,6 +311,7 @@ mod tests {
 
     #[test]
     fn reading_ahead_hands_out_the_batches_in_order_and_resumes_after_the_last_one() {
+        let _one = BUILDING.lock().unwrap_or_else(|e| e.into_inner());
         let mut plain = pipeline(Box::new(source()), 0);
         let mut ahead = pipeline(Box::new(source()), 2);
         let mut cursors = Vec::new();
@@ -339,9 +352,35 @@ mod tests {
         }
     }
 
+    /// Tests that start building threads, one at a time: one of them counts those threads.
+    static BUILDING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    /// Threads of this process named `name`.
+    fn threads_named(name: &str) -> usize {
+        std::fs::read_dir("/proc/self/task")
+            .unwrap()
+            .filter(|task| {
+                let comm = task.as_ref().unwrap().path().join("comm");
+                std::fs::read_to_string(comm).is_ok_and(|comm| comm.trim() == name)
+            })
+            .count()
+    }
+
+    /// A pipeline dropped while batches are building waits for them: none outlives it.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn no_building_thread_outlives_the_pipeline() {
+        let _one = BUILDING.lock().unwrap_or_else(|e| e.into_inner());
+        let mut wide = pipeline(Box::new(source()), 4);
+        wide.next_batch().unwrap();
+        drop(wide);
+        assert_eq!(threads_named("sgwam-batch"), 0);
+    }
+
     /// Batches built side by side still come out in the order they were read.
     #[test]
     fn batches_built_at_once_come_out_in_order() {
+        let _one = BUILDING.lock().unwrap_or_else(|e| e.into_inner());
         let mut plain = pipeline(Box::new(source()), 0);
         let mut wide = pipeline(Box::new(source()), 4);
         for _ in 0..7 {
@@ -354,6 +393,7 @@ mod tests {
 
     #[test]
     fn a_source_error_reaches_the_training_thread_with_its_message() {
+        let _one = BUILDING.lock().unwrap_or_else(|e| e.into_inner());
         let mut ahead = pipeline(Box::new(FailsSecond(0)), 2);
         assert!(ahead.next_batch().is_ok());
         let err = ahead.next_batch().unwrap_err();
