@@ -261,10 +261,7 @@ pub fn write_synthetic_store_with_geometry(
     if !(0.0..=1.0).contains(&config.perturbation) {
         return Err(DatasetError::config(
             "perturbation",
-            format!(
-                "{} is not a probability in [0, 1]",
-                config.perturbation
-            ),
+            format!("{} is not a probability in [0, 1]", config.perturbation),
         ));
     }
     let selection = match &config.tasks {
