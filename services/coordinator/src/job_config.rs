@@ -1,87 +1,45 @@
-//! The resolved trainer config a worker receives, and the job's output location.
+//! A job's complete trainer config, resolved from its spec by `sgwam-config` (the model the
+//! trainer itself uses), and the job's output location.
 //!
-//! The coordinator does not know the trainer's defaults (it never links the trainer), so the
-//! resolved config holds only what the job set: the set fields of `JobSpec.training`, then
-//! `JobSpec.overrides` written at their dotted paths. The worker lays it over its defaults.
+//! The coordinator resolves every job at submit, so a bad field or override is refused with
+//! its path before the job is queued, and again when it schedules a run: the workers receive
+//! the resolved config and parse nothing else.
 
-use serde_json::{Map, Value};
-use sgwam_proto::v1::JobSpec;
+use serde_json::Value;
+use sgwam_config::{JobConfig, JobConfigError, TrainConfig};
+use sgwam_proto::v1::{JobSpec, TrainingConfig};
 
 use crate::ids::JobId;
 
-/// Splits a dotted override path into segments; each is `[A-Za-z0-9_-]+`.
-pub fn parse_path(path: &str) -> Result<Vec<&str>, String> {
-    if path.is_empty() {
-        return Err("path must not be empty".into());
+/// What `spec` sets of its training config, in `sgwam-config`'s terms.
+pub fn job_config(spec: &JobSpec) -> JobConfig {
+    JobConfig {
+        training: spec.training.as_ref().map(set_fields).unwrap_or_default(),
+        dataset_url: spec.dataset_url.clone(),
+        teacher_cache_url: spec.teacher_cache_url.clone(),
+        checkpoint_every: spec.checkpoint_every,
+        overrides: spec
+            .overrides
+            .iter()
+            .map(|(path, value)| (path.clone(), value.clone()))
+            .collect(),
     }
-    if path.len() > 256 {
-        return Err("path must be at most 256 bytes".into());
-    }
-    let mut segments = Vec::new();
-    for segment in path.split('.') {
-        let valid = !segment.is_empty()
-            && segment
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
-        if !valid {
-            return Err(format!(
-                "path segment `{segment}` must be non-empty [A-Za-z0-9_-]"
-            ));
-        }
-        segments.push(segment);
-    }
-    Ok(segments)
 }
 
-/// Parses an override value: JSON when it parses (numbers, booleans, lists, quoted strings),
-/// else the raw text as a string, so `lr: 1e-4` and `preset: tiny` both do what they say.
-pub fn parse_value(text: &str) -> Value {
-    serde_json::from_str(text).unwrap_or_else(|_| Value::String(text.to_string()))
+/// The set fields of `training`, by proto field name.
+fn set_fields(training: &TrainingConfig) -> Vec<(String, Value)> {
+    let Value::Object(fields) = serde_json::to_value(training).expect("a plain message") else {
+        unreachable!("a message serializes to an object")
+    };
+    fields
+        .into_iter()
+        .filter(|(_, value)| !value.is_null())
+        .collect()
 }
 
-/// The resolved config as a JSON object. On a conflict (a path that goes through a value that
-/// is not an object) returns the override path and what is wrong.
-pub fn resolve_config(spec: &JobSpec) -> Result<Value, (String, String)> {
-    let mut root = Map::new();
-    if let Some(training) = &spec.training {
-        let Value::Object(fields) = serde_json::to_value(training).expect("plain struct") else {
-            unreachable!("a message serializes to an object")
-        };
-        for (key, value) in fields {
-            if !value.is_null() {
-                root.insert(key, value);
-            }
-        }
-    }
-    let mut paths: Vec<&String> = spec.overrides.keys().collect();
-    paths.sort();
-    for path in paths {
-        let segments = parse_path(path).map_err(|message| (path.clone(), message))?;
-        let value = parse_value(&spec.overrides[path]);
-        insert_at(&mut root, &segments, value).map_err(|message| (path.clone(), message))?;
-    }
-    Ok(Value::Object(root))
-}
-
-fn insert_at(root: &mut Map<String, Value>, segments: &[&str], value: Value) -> Result<(), String> {
-    let (last, parents) = segments
-        .split_last()
-        .expect("parse_path returns >= 1 segment");
-    let mut node = root;
-    for (depth, segment) in parents.iter().enumerate() {
-        let child = node
-            .entry(segment.to_string())
-            .or_insert_with(|| Value::Object(Map::new()));
-        let Value::Object(child) = child else {
-            let prefix = segments[..=depth].join(".");
-            return Err(format!(
-                "`{prefix}` is already set to a value that is not an object"
-            ));
-        };
-        node = child;
-    }
-    node.insert(last.to_string(), value);
-    Ok(())
+/// The job's checked trainer config.
+pub fn resolve(spec: &JobSpec) -> Result<TrainConfig, JobConfigError> {
+    job_config(spec).resolve()
 }
 
 /// Where the job's checkpoints go: its `output_url`, else `<output_root>/job-<id>`.
@@ -96,50 +54,56 @@ pub fn output_url(spec: &JobSpec, output_root: &str, job_id: JobId) -> String {
 mod tests {
     use std::collections::HashMap;
 
-    use serde_json::json;
-    use sgwam_proto::v1::TrainingConfig;
+    use sgwam_config::job::training_field_path;
 
     use super::*;
 
+    /// Every field of the proto's `TrainingConfig` has a config path and every mapped name
+    /// is a proto field: the mapping cannot drift from the API.
     #[test]
-    fn resolves_set_fields_and_overrides() {
+    fn every_training_config_field_is_mapped() {
+        let Value::Object(fields) = serde_json::to_value(TrainingConfig::default()).unwrap() else {
+            panic!("not an object")
+        };
+        for name in fields.keys() {
+            assert!(training_field_path(name).is_some(), "{name} has no path");
+        }
+        for (name, _) in sgwam_config::job::TRAINING_FIELDS {
+            assert!(
+                fields.contains_key(*name),
+                "{name} is no TrainingConfig field"
+            );
+        }
+    }
+
+    #[test]
+    fn set_fields_and_overrides_resolve_into_the_trainer_config() {
         let spec = JobSpec {
+            checkpoint_every: Some(50),
             training: Some(TrainingConfig {
                 n_dynamics_tokens: Some(4),
                 geometry_enabled: Some(false),
+                total_steps: Some(40),
                 ..Default::default()
             }),
             overrides: HashMap::from([
-                ("optim.betas".to_string(), "[0.9, 0.95]".to_string()),
-                ("backbone_preset".to_string(), "tiny".to_string()),
+                ("optim.adamw.beta2".to_string(), "0.99".to_string()),
                 ("lambda_pred".to_string(), "0".to_string()),
             ]),
             ..Default::default()
         };
-        let resolved = resolve_config(&spec).unwrap();
+        let config = resolve(&spec).unwrap();
+        assert_eq!(config.model.n_dynamics_tokens, 4);
+        assert!(!config.model.geometry.enabled);
+        assert_eq!(config.model.world_model.lambda, 0.0);
+        assert_eq!(config.optim.adamw.beta2, 0.99);
         assert_eq!(
-            resolved,
-            json!({
-                "n_dynamics_tokens": 4,
-                "geometry_enabled": false,
-                "optim": {"betas": [0.9, 0.95]},
-                "backbone_preset": "tiny",
-                "lambda_pred": 0,
-            })
+            (config.train.total_steps, config.train.checkpoint_every),
+            (40, 50)
         );
-    }
-
-    #[test]
-    fn empty_spec_resolves_to_empty_object() {
-        assert_eq!(resolve_config(&JobSpec::default()).unwrap(), json!({}));
-    }
-
-    #[test]
-    fn paths_are_checked() {
-        assert!(parse_path("a.b_c.d-1").is_ok());
-        assert!(parse_path("").is_err());
-        assert!(parse_path("a..b").is_err());
-        assert!(parse_path("a.b c").is_err());
+        // What an assignment carries parses back to the same config.
+        let sent = serde_json::to_string(&config).unwrap();
+        assert_eq!(TrainConfig::from_json_str(&sent).unwrap(), config);
     }
 
     #[test]

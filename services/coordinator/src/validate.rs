@@ -1,14 +1,18 @@
-//! Validation of a submitted `JobSpec`: every bad field is reported, each by its path
-//! (`spec.training.n_dynamics_tokens: must be >= 1`), so a user fixes a job file in one go.
+//! Validation of a submitted `JobSpec`: every bad field of the job itself is reported, each
+//! by its path (`spec.world_size: must be >= 1`), so a user fixes a job file in one go; then
+//! the job's complete trainer config is resolved and checked by `sgwam-config` (the model
+//! the trainer uses), and its first bad key is reported by what in the spec set it
+//! (`spec.training.n_dynamics_tokens`, `spec.overrides["optim.adamw.beta2"]`) with the key's
+//! dotted config path.
 
 use std::fmt;
 
-use sgwam_proto::v1::{DeviceKind, JobSpec, TrainingConfig};
+use sgwam_config::job::training_field_of;
+use sgwam_config::overrides::parse_path;
+use sgwam_config::{JobConfigError, Origin};
+use sgwam_proto::v1::{DeviceKind, JobSpec};
 
 use crate::job_config;
-
-/// Backbone presets the trainer knows.
-pub const BACKBONE_PRESETS: &[&str] = &["tiny", "tiny-2d", "qwen3.5-0.8b"];
 
 /// URL schemes an object store (or the local file system) can serve.
 const URL_SCHEMES: &[&str] = &[
@@ -59,23 +63,6 @@ impl Checker {
         self.range_u64(field, value.map(u64::from), u64::from(min), u64::from(max));
     }
 
-    fn non_negative(&mut self, field: &str, value: Option<f64>) {
-        match value {
-            Some(value) if !value.is_finite() => self.fail(field, "must be finite"),
-            Some(value) if value < 0.0 => self.fail(field, "must be >= 0"),
-            _ => {}
-        }
-    }
-
-    fn positive(&mut self, field: &str, value: Option<f64>, max: f64) {
-        match value {
-            Some(value) if !value.is_finite() => self.fail(field, "must be finite"),
-            Some(value) if value <= 0.0 => self.fail(field, "must be > 0"),
-            Some(value) if value > max => self.fail(field, format!("must be <= {max}")),
-            _ => {}
-        }
-    }
-
     fn location(&mut self, field: &str, value: &str) {
         if let Some(message) = location_problem(value) {
             self.fail(field, message);
@@ -115,10 +102,26 @@ pub fn validate_job_spec(spec: Option<&JobSpec>) -> Result<(), Vec<FieldViolatio
     checker.location("dataset_url", &spec.dataset_url);
     checker.location("teacher_cache_url", &spec.teacher_cache_url);
     checker.location("output_url", &spec.output_url);
-    if let Some(training) = &spec.training {
-        check_training(&mut checker, training);
+    if let Some(path) = spec
+        .training
+        .as_ref()
+        .and_then(|t| t.backbone_path.as_ref())
+    {
+        if path.is_empty() {
+            checker.fail("training.backbone_path", "must not be empty when set");
+        } else {
+            checker.location("training.backbone_path", path);
+        }
     }
-    check_overrides(&mut checker, spec);
+    // The config is resolved from fields checked above; a bad one would only be reported
+    // again through the config.
+    if check_overrides(&mut checker, spec)
+        && checker.violations.is_empty()
+        && let Err(error) = job_config::resolve(spec)
+    {
+        let (field, message) = config_violation(&error);
+        checker.fail(&field, message);
+    }
     if let Some(evaluation) = &spec.evaluation {
         let prefix = format!("{}.evaluation", checker.prefix);
         checker
@@ -132,85 +135,71 @@ pub fn validate_job_spec(spec: Option<&JobSpec>) -> Result<(), Vec<FieldViolatio
     }
 }
 
-fn check_training(checker: &mut Checker, training: &TrainingConfig) {
-    let field = |name: &str| format!("training.{name}");
-    if let Some(preset) = &training.backbone_preset
-        && !BACKBONE_PRESETS.contains(&preset.as_str())
-    {
-        let expected = BACKBONE_PRESETS.join(", ");
-        checker.fail(
-            &field("backbone_preset"),
-            format!(
-                "unknown preset `{}`, expected one of {expected}",
-                shown(preset)
-            ),
-        );
-    }
-    if let Some(path) = &training.backbone_path {
-        if path.is_empty() {
-            checker.fail(&field("backbone_path"), "must not be empty when set");
-        } else {
-            checker.location(&field("backbone_path"), path);
-        }
-    }
-    checker.range_u32(
-        &field("n_dynamics_tokens"),
-        training.n_dynamics_tokens,
-        1,
-        256,
-    );
-    checker.non_negative(&field("lambda_geo"), training.lambda_geo);
-    checker.non_negative(&field("lambda_pred"), training.lambda_pred);
-    match training.ema_momentum {
-        Some(mu) if !(0.0..1.0).contains(&mu) => {
-            checker.fail(&field("ema_momentum"), "must be in [0, 1)")
-        }
-        _ => {}
-    }
-    checker.range_u32(&field("delta"), training.delta, 1, 1024);
-    checker.range_u32(&field("horizon"), training.horizon, 1, 1024);
-    checker.range_u32(&field("latent_dim"), training.latent_dim, 1, 65_536);
-    checker.range_u32(&field("predictor_depth"), training.predictor_depth, 1, 128);
-    checker.range_u32(&field("expert_width"), training.expert_width, 1, 65_536);
-    checker.range_u32(&field("expert_depth"), training.expert_depth, 1, 128);
-    checker.positive(&field("lr_vlm"), training.lr_vlm, 1.0);
-    checker.positive(&field("lr_modules"), training.lr_modules, 1.0);
-    checker.positive(&field("lr_action_expert"), training.lr_action_expert, 1.0);
-    checker.non_negative(&field("weight_decay"), training.weight_decay);
-    checker.positive(&field("grad_clip_norm"), training.grad_clip_norm, f64::MAX);
-    checker.range_u64(&field("total_steps"), training.total_steps, 1, MAX_STEP);
-    checker.range_u64(&field("warmup_steps"), training.warmup_steps, 0, MAX_STEP);
-    if let (Some(warmup), Some(total)) = (training.warmup_steps, training.total_steps)
-        && warmup > total
-    {
-        checker.fail(
-            &field("warmup_steps"),
-            format!("must be <= training.total_steps ({total})"),
-        );
-    }
-    checker.range_u32(&field("batch_size"), training.batch_size, 1, 65_536);
-}
-
-fn check_overrides(checker: &mut Checker, spec: &JobSpec) {
+/// Checks the overrides' count, paths and sizes; true when they can be resolved.
+fn check_overrides(checker: &mut Checker, spec: &JobSpec) -> bool {
     if spec.overrides.len() > 256 {
         checker.fail("overrides", "must have at most 256 entries");
-        return;
+        return false;
     }
     let mut paths: Vec<&String> = spec.overrides.keys().collect();
     paths.sort();
+    let mut fine = true;
     for path in paths {
-        let field = format!("overrides[{:?}]", shown(path));
-        if let Err(message) = job_config::parse_path(path) {
+        let field = override_field(path);
+        if let Err(message) = parse_path(path) {
             checker.fail(&field, message);
+            fine = false;
         } else if spec.overrides[path].len() > 4096 {
             checker.fail(&field, "value must be at most 4096 bytes");
+            fine = false;
         }
     }
-    if checker.violations.is_empty()
-        && let Err((path, message)) = job_config::resolve_config(spec)
-    {
-        checker.fail(&format!("overrides[{:?}]", shown(&path)), message);
+    fine
+}
+
+/// `overrides["PATH"]`, the field a violation of one override names (relative to `spec`).
+fn override_field(path: &str) -> String {
+    format!("overrides[{:?}]", shown(path))
+}
+
+/// The spec field (relative to `spec`) that set the config key at fault, and the message
+/// naming the key's config path. A key the spec did not set is named where it can be set: its
+/// `training` field if it has one, else an override of its path.
+fn config_violation(error: &JobConfigError) -> (String, String) {
+    let field = match &error.origin {
+        Origin::Training(name) => format!("training.{name}"),
+        Origin::Override(path) => override_field(path),
+        Origin::DatasetUrl => "dataset_url".into(),
+        Origin::TeacherCacheUrl => "teacher_cache_url".into(),
+        Origin::CheckpointEvery => "checkpoint_every".into(),
+        Origin::Default => match training_field_of(&error.key) {
+            Some(name) => format!("training.{name}"),
+            None if error.key.is_empty() => "training".into(),
+            None => override_field(&error.key),
+        },
+    };
+    let message = if error.key.is_empty() {
+        shown_message(&error.message)
+    } else {
+        format!(
+            "invalid config key `{}`: {}",
+            shown(&error.key),
+            shown_message(&error.message)
+        )
+    };
+    (field, message)
+}
+
+/// A config error's message as the answer carries it: at most 512 characters (it quotes
+/// user values and, for an unknown key, the keys the table has).
+fn shown_message(message: &str) -> String {
+    const MAX_CHARS: usize = 512;
+    if message.chars().count() <= MAX_CHARS {
+        return message.to_string();
     }
+    let mut cut: String = message.chars().take(MAX_CHARS).collect();
+    cut.push('…');
+    cut
 }
 
 /// User text as an error message quotes it: at most 64 characters, so a hostile value cannot
@@ -255,6 +244,8 @@ fn location_problem(value: &str) -> Option<String> {
 mod tests {
     use std::collections::HashMap;
 
+    use sgwam_proto::v1::TrainingConfig;
+
     use super::*;
 
     fn minimal() -> JobSpec {
@@ -292,15 +283,7 @@ mod tests {
             max_restarts: Some(1000),
             dataset_url: "ftp://x".into(),
             training: Some(TrainingConfig {
-                backbone_preset: Some("huge".into()),
-                n_dynamics_tokens: Some(0),
-                lambda_geo: Some(-1.0),
-                lambda_pred: Some(f64::NAN),
-                ema_momentum: Some(1.0),
-                lr_vlm: Some(0.0),
-                warmup_steps: Some(10),
-                total_steps: Some(5),
-                batch_size: Some(0),
+                backbone_path: Some(String::new()),
                 ..Default::default()
             }),
             ..Default::default()
@@ -312,14 +295,7 @@ mod tests {
             "spec.device: unknown device kind 9, expected cpu or cuda",
             "spec.max_restarts: must be <= 100",
             "spec.dataset_url: unknown URL scheme `ftp`",
-            "spec.training.backbone_preset: unknown preset `huge`",
-            "spec.training.n_dynamics_tokens: must be >= 1",
-            "spec.training.lambda_geo: must be >= 0",
-            "spec.training.lambda_pred: must be finite",
-            "spec.training.ema_momentum: must be in [0, 1)",
-            "spec.training.lr_vlm: must be > 0",
-            "spec.training.warmup_steps: must be <= training.total_steps (5)",
-            "spec.training.batch_size: must be >= 1",
+            "spec.training.backbone_path: must not be empty when set",
         ];
         for want in expected {
             assert!(
@@ -351,9 +327,92 @@ mod tests {
             }),
             output_url: "s3://bucket/runs".into(),
             dataset_url: "/data/libero".into(),
+            teacher_cache_url: "/data/libero/teacher-cache/vggt".into(),
             ..minimal()
         };
         assert_eq!(validate_job_spec(Some(&spec)), Ok(()));
+    }
+
+    /// The first bad key of the resolved trainer config, named by the spec field that set it
+    /// and by its config path.
+    fn config_violation_of(spec: JobSpec) -> String {
+        let messages = fields(&spec);
+        assert_eq!(messages.len(), 1, "{messages:#?}");
+        messages[0].clone()
+    }
+
+    #[test]
+    fn a_bad_trainer_config_is_named_by_its_field_and_config_path() {
+        let training = |training: TrainingConfig| JobSpec {
+            training: Some(training),
+            ..minimal()
+        };
+        let overrides = |pairs: &[(&str, &str)]| JobSpec {
+            overrides: pairs
+                .iter()
+                .map(|(path, value)| (path.to_string(), value.to_string()))
+                .collect(),
+            ..minimal()
+        };
+        // The tiny preset's warm-up (20 steps) is longer than a 10-step run.
+        assert_eq!(
+            config_violation_of(training(TrainingConfig {
+                total_steps: Some(10),
+                ..Default::default()
+            })),
+            "spec.training.warmup_steps: invalid config key `optim.warmup_steps`: 20 warm-up \
+             steps must be fewer than train.total_steps (10)"
+        );
+        let message = config_violation_of(training(TrainingConfig {
+            backbone_preset: Some("huge".into()),
+            ..Default::default()
+        }));
+        assert!(
+            message.starts_with(
+                "spec.training.backbone_preset: invalid config key `model.backbone.preset`: \
+                 unknown preset `huge`"
+            ),
+            "{message}"
+        );
+        let message = config_violation_of(training(TrainingConfig {
+            n_dynamics_tokens: Some(0),
+            ..Default::default()
+        }));
+        assert!(
+            message.starts_with(
+                "spec.training.n_dynamics_tokens: invalid config key `model.n_dynamics_tokens`"
+            ),
+            "{message}"
+        );
+        let message = config_violation_of(overrides(&[("model.geometry.lamda", "0.3")]));
+        assert!(
+            message.starts_with(
+                "spec.overrides[\"model.geometry.lamda\"]: invalid config key \
+                 `model.geometry.lamda`: "
+            ) && message.contains("unknown field `lamda`"),
+            "{message}"
+        );
+        let message = config_violation_of(overrides(&[("train.batch_size", "many")]));
+        assert!(
+            message.starts_with(
+                "spec.overrides[\"train.batch_size\"]: invalid config key `train.batch_size`"
+            ),
+            "{message}"
+        );
+        let message = config_violation_of(overrides(&[("optim.adamw.beta2", "1.5")]));
+        assert!(
+            message.starts_with("spec.overrides[\"optim.adamw.beta2\"]: "),
+            "{message}"
+        );
+        // A store whose geometry targets are missing names the job's teacher_cache_url.
+        let message = config_violation_of(JobSpec {
+            dataset_url: "/data/store".into(),
+            ..minimal()
+        });
+        assert!(
+            message.starts_with("spec.teacher_cache_url: invalid config key `data.teacher_cache`"),
+            "{message}"
+        );
     }
 
     #[test]

@@ -81,6 +81,7 @@ fn job_spec(name: &str, world_size: u32, total_steps: u64) -> JobSpec {
             backbone_preset: Some("tiny".into()),
             n_dynamics_tokens: Some(4),
             total_steps: Some(total_steps),
+            warmup_steps: Some(1),
             ..Default::default()
         }),
         ..Default::default()
@@ -297,9 +298,12 @@ async fn a_job_runs_to_success_with_metrics_and_checkpoints() {
         ),
         (job.job_id.as_str(), 0, 0, 1)
     );
+    // The complete trainer config, resolved by the coordinator.
     let config: serde_json::Value = serde_json::from_str(&assignment.config_json).unwrap();
-    assert_eq!(config["n_dynamics_tokens"], 4);
-    assert_eq!(config["backbone_preset"], "tiny");
+    assert_eq!(config["model"]["n_dynamics_tokens"], 4);
+    assert_eq!(config["model"]["backbone"]["preset"], "tiny");
+    assert_eq!(config["train"]["checkpoint_every"], 50);
+    assert_eq!(config["optim"]["warmup_steps"], 1);
     assert!(
         assignment
             .output_url
@@ -656,13 +660,81 @@ async fn a_gang_of_two_rendezvous_and_a_lost_worker_restarts_the_job() {
     running.shutdown().await.unwrap();
 }
 
+/// A job whose trainer config is invalid is refused by SubmitJob, naming what in the spec
+/// set the bad key and the key's config path; nothing is queued, so no worker sees it.
+#[tokio::test]
+async fn a_bad_trainer_config_is_refused_at_submit_with_its_path() {
+    let running = start_coordinator().await;
+    let (mut jobs, _) = clients(&running).await;
+    let mut submit = async |spec: JobSpec| {
+        jobs.submit_job(SubmitJobRequest { spec: Some(spec) })
+            .await
+            .unwrap_err()
+    };
+    // Warm-up longer than the run: the tiny preset's 20 warm-up steps for 10 steps.
+    let mut short = job_spec("short", 1, 10);
+    short.training.as_mut().unwrap().warmup_steps = None;
+    let refused = submit(short).await;
+    assert_eq!(refused.code(), Code::InvalidArgument);
+    assert_eq!(
+        refused.message(),
+        "spec.training.warmup_steps: invalid config key `optim.warmup_steps`: 20 warm-up steps \
+         must be fewer than train.total_steps (10)"
+    );
+    // An unknown override path and a bad override value, each by its path.
+    let mut unknown = job_spec("unknown", 1, 100);
+    unknown
+        .overrides
+        .insert("model.world_model.lamda".into(), "0.3".into());
+    let refused = submit(unknown).await;
+    assert_eq!(refused.code(), Code::InvalidArgument);
+    assert!(
+        refused.message().starts_with(
+            "spec.overrides[\"model.world_model.lamda\"]: invalid config key \
+             `model.world_model.lamda`: "
+        ),
+        "{}",
+        refused.message()
+    );
+    let mut bad_value = job_spec("bad value", 1, 100);
+    bad_value
+        .overrides
+        .insert("optim.adamw.beta2".into(), "1.5".into());
+    let refused = submit(bad_value).await;
+    assert!(
+        refused.message().starts_with(
+            "spec.overrides[\"optim.adamw.beta2\"]: invalid config key `optim.adamw.beta2`: \
+             must be in [0, 1)"
+        ),
+        "{}",
+        refused.message()
+    );
+    // A typed field out of range is named by its field.
+    let mut no_tokens = job_spec("no tokens", 1, 100);
+    no_tokens.training.as_mut().unwrap().n_dynamics_tokens = Some(0);
+    let refused = submit(no_tokens).await;
+    assert!(
+        refused.message().starts_with(
+            "spec.training.n_dynamics_tokens: invalid config key `model.n_dynamics_tokens`"
+        ),
+        "{}",
+        refused.message()
+    );
+    let listed = jobs
+        .list_jobs(ListJobsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(listed.jobs.is_empty(), "{:?}", listed.jobs);
+    running.shutdown().await.unwrap();
+}
+
 #[tokio::test]
 async fn bad_specs_and_bad_tokens_are_refused() {
     let running = start_coordinator().await;
     let (mut jobs, _) = clients(&running).await;
     let mut spec = job_spec("bad", 0, 100);
-    spec.training.as_mut().unwrap().n_dynamics_tokens = Some(0);
-    spec.training.as_mut().unwrap().lambda_geo = Some(-0.5);
+    spec.max_restarts = Some(101);
     let refused = jobs
         .submit_job(SubmitJobRequest { spec: Some(spec) })
         .await
@@ -670,8 +742,7 @@ async fn bad_specs_and_bad_tokens_are_refused() {
     assert_eq!(refused.code(), Code::InvalidArgument);
     for field in [
         "spec.world_size: must be >= 1",
-        "spec.training.n_dynamics_tokens: must be >= 1",
-        "spec.training.lambda_geo: must be >= 0",
+        "spec.max_restarts: must be <= 100",
     ] {
         assert!(
             refused.message().contains(field),

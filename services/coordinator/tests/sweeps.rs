@@ -138,6 +138,7 @@ fn sweep_spec(name: &str, parameters: Vec<SearchParameter>, total_steps: u64) ->
             training: Some(TrainingConfig {
                 backbone_preset: Some("tiny".into()),
                 total_steps: Some(total_steps),
+                warmup_steps: Some(1),
                 ..Default::default()
             }),
             ..Default::default()
@@ -508,7 +509,8 @@ async fn a_bad_sweep_is_refused_naming_every_field() {
     let message = status.message();
     assert!(
         message.contains(
-            "trial 1 (n_dynamics_tokens=0): spec.training.n_dynamics_tokens: must be >= 1"
+            "trial 1 (n_dynamics_tokens=0): spec.training.n_dynamics_tokens: invalid config \
+             key `model.n_dynamics_tokens`: must be in [1, 256], got 0"
         ),
         "{message}"
     );
@@ -516,6 +518,38 @@ async fn a_bad_sweep_is_refused_naming_every_field() {
         message.contains("trial 2 (n_dynamics_tokens=\"many\")"),
         "{message}"
     );
+    // A trial whose resolved trainer config is invalid (a warm-up longer than the 10-step
+    // run, set through an override path) refuses the sweep before any trial is submitted.
+    let spec = sweep_spec(
+        "long warm-up",
+        vec![grid("optim.warmup_steps", &["2", "50"])],
+        10,
+    );
+    let status = client
+        .submit_sweep(SubmitSweepRequest { spec: Some(spec) })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(
+        status.message().contains(
+            "trial 1 (optim.warmup_steps=50): spec.overrides[\"optim.warmup_steps\"]: invalid \
+             config key `optim.warmup_steps`: 50 warm-up steps must be fewer than \
+             train.total_steps (10)"
+        ),
+        "{}",
+        status.message()
+    );
+    assert!(
+        !status.message().contains("trial 0"),
+        "{}",
+        status.message()
+    );
+    let listed = client
+        .list_sweeps(ListSweepsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(listed.sweeps.is_empty(), "{:?}", listed.sweeps);
     let empty = client
         .submit_sweep(SubmitSweepRequest { spec: None })
         .await

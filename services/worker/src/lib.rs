@@ -11,7 +11,6 @@ pub mod agent;
 pub mod config_check;
 pub mod evaluation;
 pub mod failure;
-pub mod job_config;
 pub mod reporter;
 pub mod run;
 

@@ -17,7 +17,7 @@ use sgwam_trainer::collective::{
 use sgwam_trainer::train::trainer::default_source;
 use sgwam_trainer::train::{
     GradientSync, MetricsSink, RunHooks, RunOutcome, SingleProcess, StepControl, StepMetrics,
-    Trainer,
+    TrainConfig, Trainer,
 };
 use tch::Device;
 use tokio::sync::mpsc;
@@ -25,7 +25,6 @@ use tracing::Instrument;
 
 use crate::agent::{Client, WorkerConfig};
 use crate::failure::{RunError, WatchedCollective, classify};
-use crate::job_config::{JobData, resolve_train_config};
 use crate::reporter::{Reporter, retryable};
 
 /// How long one rank waits for the others to join the collective.
@@ -262,13 +261,10 @@ async fn train(
     control: Arc<RunControl>,
     reporter: &Reporter,
 ) -> Result<(RunOutcome, Option<FinalCheckpoint>), RunError> {
-    let data = JobData {
-        dataset_url: &assignment.dataset_url,
-        teacher_cache_url: &assignment.teacher_cache_url,
-    };
-    let train_config =
-        resolve_train_config(&assignment.config_json, assignment.checkpoint_every, data)
-            .map_err(RunError::training)?;
+    // The coordinator resolved and checked the job's whole config when it was submitted.
+    let train_config = TrainConfig::from_json_str(&assignment.config_json)
+        .context("the assignment's trainer config")
+        .map_err(RunError::training)?;
     let collective = join_collective(&mut client, worker_id, assignment, config)
         .await
         .map_err(RunError::peer_lost)?;

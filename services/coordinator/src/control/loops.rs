@@ -34,14 +34,16 @@ impl Coordinator {
                 .iter()
                 .find(|job| job.id == gang.job_id)
                 .expect("planned from the queue");
-            let config_json = match job_config::resolve_config(&job.spec) {
-                Ok(config) => config.to_string(),
-                Err((path, message)) => {
-                    // Validated at submit; only a spec stored by an older version can get here.
-                    tracing::error!(job_id = %job.id, %path, %message, "stored spec does not resolve");
+            let config = match job_config::resolve(&job.spec) {
+                Ok(config) => config,
+                Err(error) => {
+                    // Resolved at submit; only a spec stored by a version with other config
+                    // rules can get here.
+                    tracing::error!(job_id = %job.id, %error, "stored spec does not resolve");
                     continue;
                 }
             };
+            let config_json = serde_json::to_string(&config).expect("a config serializes");
             let update = JobUpdate {
                 worker_ids: Some(gang.workers.clone()),
                 scheduled_ms: Some(now_ms()),
@@ -78,7 +80,7 @@ impl Coordinator {
                         &self.settings.output_root,
                         job.id,
                     ),
-                    checkpoint_every: job.spec.checkpoint_every.unwrap_or(1000),
+                    checkpoint_every: config.train.checkpoint_every,
                     resume_checkpoint_uri: resume_checkpoint_uri.clone(),
                     resume_step,
                     job_name: job.spec.name.clone(),

@@ -12,8 +12,8 @@ use std::collections::{BTreeMap, BTreeSet};
 use serde_json::Value;
 use sgwam_proto::v1::{SearchMethod, SearchParameter, SweepSpec};
 
-use crate::job_config::{parse_path, parse_value};
 use crate::validate::FieldViolation;
+use sgwam_config::overrides::{parse_path, parse_value};
 
 /// Most trials one sweep may have (grid combinations or random draws).
 pub const MAX_TRIALS: usize = 1000;

@@ -3,7 +3,7 @@
 //! A value whose path is a `TrainingConfig` field name goes into `training`, so the job is
 //! validated exactly as a submitted job would be (`n_dynamics_tokens: 0` is refused at submit,
 //! not by a worker an hour later); any other path goes into `overrides` as JSON text, which
-//! the coordinator's config resolution parses back to the same value.
+//! the config resolution (`sgwam-config`) parses back to the same value.
 
 use serde_json::{Map, Value};
 use sgwam_proto::v1::{JobSpec, TrainingConfig};
@@ -71,7 +71,9 @@ mod tests {
     use serde_json::json;
 
     use super::*;
-    use crate::job_config::resolve_config;
+    use sgwam_config::train::DataConfig;
+
+    use crate::job_config::resolve;
 
     fn values(pairs: &[(&str, Value)]) -> TrialValues {
         pairs
@@ -91,7 +93,7 @@ mod tests {
             }),
             overrides: HashMap::from([
                 ("lambda_pred".to_string(), "0.5".to_string()),
-                ("optim.betas".to_string(), "[0.9, 0.95]".to_string()),
+                ("optim.adamw.beta2".to_string(), "0.99".to_string()),
             ]),
             ..Default::default()
         }
@@ -116,19 +118,16 @@ mod tests {
             !spec.overrides.contains_key("lambda_pred"),
             "the base's override of a swept field is dropped, else it would win"
         );
-        let resolved = resolve_config(&spec).unwrap();
-        assert_eq!(resolved["n_dynamics_tokens"], json!(16));
-        assert_eq!(resolved["lambda_pred"], json!(0.0));
-        assert_eq!(
-            resolved["model"]["world_model"]["null_actions"],
-            json!(true)
-        );
-        assert_eq!(
-            resolved["data"]["kind"],
-            json!("synthetic"),
+        let resolved = resolve(&spec).unwrap();
+        assert_eq!(resolved.model.n_dynamics_tokens, 16);
+        assert_eq!(resolved.model.world_model.lambda, 0.0);
+        assert!(resolved.model.world_model.null_actions);
+        assert!(
+            matches!(resolved.data, DataConfig::Synthetic { .. }),
             "strings stay strings"
         );
-        assert_eq!(resolved["optim"]["betas"], json!([0.9, 0.95]));
+        assert_eq!(resolved.optim.adamw.beta2, 0.99);
+        assert_eq!(resolved.train.total_steps, 100);
     }
 
     #[test]

@@ -83,6 +83,7 @@ pub fn job_spec(name: &str, world_size: u32, max_restarts: Option<u32>) -> JobSp
         checkpoint_every: Some(2),
         training: Some(TrainingConfig {
             total_steps: Some(10),
+            warmup_steps: Some(1),
             ..Default::default()
         }),
         ..Default::default()
