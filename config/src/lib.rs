@@ -11,6 +11,8 @@
 //!   schedule, which checkpoints survive, and the loader settings shared with `sgwam-dataset`.
 //! - [`overrides`]: dotted paths and values, the one syntax of `--set`, job overrides and
 //!   sweep parameters.
+//! - [`store_url`]: what a store, cache or output location may be (a path or a URL of a
+//!   known scheme), judged from its text.
 //! - [`job`]: a job of the job API (its `TrainingConfig` fields, URLs and overrides) resolved
 //!   into a checked [`TrainConfig`], with the one mapping from those fields to config paths.
 //! - [`error`]: [`ConfigError`], the file a config came from and its key at fault.
@@ -28,6 +30,7 @@ pub mod overrides;
 pub mod qwen3_5;
 pub mod retention;
 pub mod schedule;
+pub mod store_url;
 pub mod train;
 
 pub use error::ConfigError;

@@ -20,41 +20,7 @@ use tokio::runtime::Runtime;
 
 use crate::error::{DatasetError, Result};
 
-/// The URL schemes a store location may have, each with the crate feature that opens it
-/// (`None`: every build). A location without `://` is a local path.
-pub const STORE_URL_SCHEMES: &[(&str, Option<&str>)] = &[
-    ("file", None),
-    ("s3", Some("s3")),
-    ("s3a", Some("s3")),
-    ("gs", Some("gcs")),
-    ("az", Some("azure")),
-    ("azure", Some("azure")),
-    ("abfs", Some("azure")),
-    ("abfss", Some("azure")),
-    ("adl", Some("azure")),
-];
-
-/// What is wrong with `url` as a store location, judged from its text alone (no I/O, no build
-/// features), so a service that never opens stores can refuse what no worker could open: a
-/// local path, or a URL of one of [`STORE_URL_SCHEMES`] with a location after the scheme.
-pub fn store_url_problem(url: &str) -> Option<String> {
-    if url.trim().is_empty() {
-        return Some("is empty".into());
-    }
-    let (scheme, rest) = url.split_once("://")?;
-    if !STORE_URL_SCHEMES.iter().any(|(known, _)| *known == scheme) {
-        let expected: Vec<&str> = STORE_URL_SCHEMES.iter().map(|(name, _)| *name).collect();
-        let shown: String = scheme.chars().take(32).collect();
-        return Some(format!(
-            "unknown URL scheme `{shown}`, expected a path or one of {}",
-            expected.join(", ")
-        ));
-    }
-    if rest.trim_matches('/').is_empty() {
-        return Some("URL has no location after the scheme".into());
-    }
-    None
-}
+pub use sgwam_config::store_url::{STORE_URL_SCHEMES, store_url_problem};
 
 /// Whether `url` names the local filesystem (a plain path or `file://`).
 pub fn is_local_url(url: &str) -> bool {
@@ -440,8 +406,7 @@ mod tests {
     #[test]
     fn files_go_up_and_come_down_in_parts() {
         let dir = crate::test_support::temp_dir("location-files");
-        let memory =
-            StoreLocation::with_store("memory://test", Arc::new(InMemory::new()), Path::default());
+        let memory = StoreLocation::in_memory("memory://test");
         let root = memory.child("runs/a");
         assert_eq!(root.url(), "memory://test/runs/a");
         // Larger than one part, so the upload is multipart and the download ranged.
@@ -467,25 +432,13 @@ mod tests {
     }
 
     #[test]
-    fn store_urls_are_judged_by_their_text() {
-        for ok in [
-            "runs/x",
-            "/abs/path",
-            "file:///tmp/x",
-            "s3://bucket/prefix",
-            "gs://b",
-            "az://c/p",
-        ] {
-            assert_eq!(store_url_problem(ok), None, "{ok}");
-        }
-        assert!(
-            store_url_problem("ftp://host/x")
-                .unwrap()
-                .contains("unknown URL scheme `ftp`")
-        );
-        assert!(store_url_problem("s3://").unwrap().contains("no location"));
-        assert!(store_url_problem("").is_some());
-        assert!(is_local_url("file:///tmp") && is_local_url("rel/dir") && !is_local_url("s3://b"));
+    fn local_urls_are_told_from_cloud_ones() {
+        assert!(is_local_url("file:///tmp") && is_local_url("rel/dir"));
+        assert!(!is_local_url("s3://b") && !is_local_url("gs://b/x"));
+        let err = StoreLocation::open("ftp://host/x", false)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("unknown URL scheme `ftp`"), "{err}");
     }
 
     #[test]

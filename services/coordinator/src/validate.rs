@@ -9,15 +9,11 @@ use std::fmt;
 
 use sgwam_config::job::training_field_of;
 use sgwam_config::overrides::parse_path;
+use sgwam_config::store_url::store_url_problem;
 use sgwam_config::{JobConfigError, Origin};
 use sgwam_proto::v1::{DeviceKind, JobSpec};
 
 use crate::job_config;
-
-/// URL schemes an object store (or the local file system) can serve.
-const URL_SCHEMES: &[&str] = &[
-    "file", "s3", "gs", "az", "abfs", "abfss", "http", "https", "memory",
-];
 
 /// Largest step count or step value we accept (steps are stored as signed 64-bit integers).
 pub const MAX_STEP: u64 = i64::MAX as u64;
@@ -215,7 +211,8 @@ pub fn shown(text: &str) -> String {
 }
 
 /// What is wrong with a dataset/teacher/output location, if anything. Empty is fine (the
-/// field's default applies); otherwise it is a URL with a known scheme or a file path.
+/// field's default applies); otherwise it is a file path or a URL of a scheme the workers'
+/// stores open (`sgwam_config::store_url`, the check `sgwam-dataset` makes too).
 fn location_problem(value: &str) -> Option<String> {
     if value.is_empty() {
         return None;
@@ -226,18 +223,7 @@ fn location_problem(value: &str) -> Option<String> {
     if value.chars().any(|c| c.is_control() || c.is_whitespace()) {
         return Some("must not contain whitespace or control characters".into());
     }
-    let (scheme, rest) = value.split_once("://")?;
-    if !URL_SCHEMES.contains(&scheme) {
-        let expected = URL_SCHEMES.join(", ");
-        return Some(format!(
-            "unknown URL scheme `{}`, expected a path or one of {expected}",
-            shown(scheme)
-        ));
-    }
-    if rest.is_empty() {
-        return Some("URL has no location after the scheme".into());
-    }
-    None
+    store_url_problem(value)
 }
 
 #[cfg(test)]
