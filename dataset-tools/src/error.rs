@@ -163,4 +163,23 @@ impl DatasetError {
             reason: reason.into(),
         }
     }
+
+    /// Whether the store or its teacher cache is missing, unreachable or damaged (rather than
+    /// the request or the code being wrong): reading it again will not help.
+    pub fn is_store_fault(&self) -> bool {
+        matches!(
+            self,
+            DatasetError::InvalidUrl { .. }
+                | DatasetError::ObjectStore { .. }
+                | DatasetError::NotFound { .. }
+                | DatasetError::BadManifest { .. }
+                | DatasetError::UnsupportedVersion { .. }
+                | DatasetError::DamagedShard { .. }
+                | DatasetError::Io { .. }
+                | DatasetError::TeacherCacheMissing { .. }
+                | DatasetError::TeacherCacheIncomplete { .. }
+                | DatasetError::StaleTeacherCache { .. }
+                | DatasetError::DamagedTeacherCache { .. }
+        )
+    }
 }

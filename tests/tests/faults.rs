@@ -2,7 +2,8 @@
 //!
 //! - a worker killed at a random step costs one restart from the latest checkpoint, and the
 //!   job's final online and EMA parameters (and its loss curve) equal an uninterrupted run's
-//!   bit for bit; a disk error fails a job at once with its reason;
+//!   bit for bit; a disk error fails a job at once with its reason, and so does a store that
+//!   does not exist;
 //! - a coordinator killed and started again mid-job loses nothing: the workers reconnect and
 //!   carry on, and the metric history is whole (one branch, no gaps, no duplicates).
 
@@ -129,7 +130,7 @@ async fn a_worker_killed_at_a_random_step_costs_a_restart_and_no_parameter_chang
     // A disk error (the output location is under a regular file) fails a job at once.
     let blocker = cluster.dir.join("a-file");
     std::fs::write(&blocker, b"not a directory").unwrap();
-    let mut disk = spec("disk-error", 1, 2, 1);
+    let mut disk = spec("disk-error", 1, 3, 1);
     disk.output_url = blocker.join("out").display().to_string();
     let disk = submit(&mut client, disk).await;
     let failed = wait_for(&mut client, &disk, JOB_TIMEOUT, &logs, terminal).await;
@@ -138,6 +139,21 @@ async fn a_worker_killed_at_a_random_step_costs_a_restart_and_no_parameter_chang
     assert!(
         failed.failure_reason.contains("(storage)")
             && failed.failure_reason.contains("not restarted"),
+        "{}",
+        failed.failure_reason
+    );
+    // A job whose demonstration store does not exist fails at once as a storage fault with
+    // the store's message; it is not retried.
+    let mut missing = spec("missing-store", 1, 4, 2);
+    missing.dataset_url = cluster.dir.join("no-such-store").display().to_string();
+    missing.training.as_mut().unwrap().geometry_enabled = Some(false);
+    let missing = submit(&mut client, missing).await;
+    let failed = wait_for(&mut client, &missing, JOB_TIMEOUT, &logs, terminal).await;
+    assert_eq!(failed.state, JobState::Failed as i32, "{failed:?}");
+    assert_eq!(failed.run_id, 0, "a missing store is not retried");
+    assert!(
+        failed.failure_reason.contains("(storage)")
+            && failed.failure_reason.contains("no store at"),
         "{}",
         failed.failure_reason
     );

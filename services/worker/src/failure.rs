@@ -10,6 +10,7 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use sgwam_dataset::DatasetError;
 use sgwam_proto::v1::FailureKind;
 use sgwam_trainer::checkpoint::CheckpointError;
 use sgwam_trainer::train::GradientSync;
@@ -88,10 +89,13 @@ pub fn classify(
 }
 
 /// Whether an I/O error (of the disk, a checkpoint file or the object store checkpoints go
-/// to) is among the causes.
+/// to) or a missing, unreachable or damaged demonstration store is among the causes.
 fn is_storage(error: &anyhow::Error) -> bool {
     error.chain().any(|cause| {
         cause.is::<std::io::Error>()
+            || cause
+                .downcast_ref::<DatasetError>()
+                .is_some_and(DatasetError::is_store_fault)
             || matches!(
                 cause.downcast_ref::<CheckpointError>(),
                 Some(CheckpointError::Io { .. } | CheckpointError::Store { .. })
@@ -150,6 +154,8 @@ mod tests {
     use std::path::PathBuf;
 
     use anyhow::Context;
+    use sgwam_dataset::LoaderConfig;
+    use sgwam_trainer::train::store_source::StoreSource;
 
     use super::*;
 
@@ -175,6 +181,22 @@ mod tests {
         assert_eq!(
             RunError::storage_or_training(io.unwrap_err()).kind,
             FailureKind::Storage
+        );
+        // A job whose store does not exist fails as a storage fault, which the default
+        // restart policy does not retry.
+        let missing = std::env::temp_dir().join("sgwam-no-such-store");
+        let opened = StoreSource::new(&missing.display().to_string(), LoaderConfig::default());
+        let failure = RunError::storage_or_training(opened.err().expect("no store there"));
+        assert_eq!(failure.kind, FailureKind::Storage);
+        assert!(
+            format!("{:#}", failure.error).contains("no store at"),
+            "{:#}",
+            failure.error
+        );
+        let bad_config = DatasetError::config("batch_size", "must be at least 1");
+        assert_eq!(
+            RunError::storage_or_training(bad_config.into()).kind,
+            FailureKind::Training
         );
         let corrupt = RunError::unreadable_checkpoint(bug());
         assert_eq!(corrupt.kind, FailureKind::CheckpointUnreadable);

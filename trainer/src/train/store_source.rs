@@ -17,8 +17,10 @@ pub struct StoreSource {
 impl StoreSource {
     pub fn new(url: &str, config: LoaderConfig) -> anyhow::Result<Self> {
         let (seed, rank, world_size) = (config.seed, config.rank as u64, config.world_size as u64);
+        // The store's error stays in the chain: the worker classes a missing or unreadable
+        // store as a storage fault.
         let loader = Loader::new(url, config)
-            .map_err(|err| anyhow::anyhow!("opening the store {url}: {err}"))?;
+            .map_err(|err| anyhow::Error::new(err).context(format!("opening the store {url}")))?;
         Ok(Self {
             loader,
             seed,
@@ -65,7 +67,7 @@ impl SampleSource for StoreSource {
         let batch = self
             .loader
             .next_batch()
-            .map_err(|err| anyhow::anyhow!("reading the store: {err}"))?;
+            .map_err(|err| anyhow::Error::new(err).context("reading the store"))?;
         let cursor = batch.cursor;
         Ok(batch
             .samples
