@@ -137,12 +137,10 @@ impl DataPipeline {
                 match thread.join() {
                     Ok(source) => self.worker = Worker::Idle(source),
                     Err(panic) => {
-                        let message = panic
-                            .downcast_ref::<String>()
-                            .map(String::as_str)
-                            .or_else(|| panic.downcast_ref::<&str>().copied())
-                            .unwrap_or("no message");
-                        anyhow::bail!("the data prefetch thread panicked: {message}");
+                        anyhow::bail!(
+                            "the data prefetch thread panicked: {}",
+                            panic_message(&panic)
+                        );
                     }
                 }
             }
@@ -216,15 +214,20 @@ fn settled(
 /// A building thread's batch, or its panic as an error.
 fn joined(handle: JoinHandle<anyhow::Result<PreparedBatch>>) -> anyhow::Result<PreparedBatch> {
     handle.join().unwrap_or_else(|panic| {
-        let message = panic
-            .downcast_ref::<String>()
-            .map(String::as_str)
-            .or_else(|| panic.downcast_ref::<&str>().copied())
-            .unwrap_or("no message");
         Err(anyhow::anyhow!(
-            "a batch-building thread panicked: {message}"
+            "a batch-building thread panicked: {}",
+            panic_message(&panic)
         ))
     })
+}
+
+/// A panic's message, when it has one.
+fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> &str {
+    panic
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| panic.downcast_ref::<&str>().copied())
+        .unwrap_or("no message")
 }
 
 fn prepare(
