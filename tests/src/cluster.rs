@@ -1,181 +1,209 @@
-//! A cluster of the real binaries on loopback whose processes the fault tests kill (SIGKILL)
-//! and start again: one `sgwam-coordinator` (a SQLite file, a fixed port, so a restarted one
-//! is found where the old one was) and named `sgwam-worker`s.
+//! The workspace tests' clusters of the real binaries on loopback: `sgwam_cli`'s
+//! [`LocalCluster`] (the launcher `sgwam demo` and `sgwam replicate` use) over the binaries of
+//! this target folder, in a fresh directory named after the test, with one token. The fault
+//! tests kill (SIGKILL) and start its processes again; the coordinator keeps its port and
+//! SQLite file across restarts. Every process is killed on drop, and the directory removed
+//! unless the test is failing (its logs stay for reading).
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Output;
 use std::time::{Duration, Instant};
 
-use sgwam_proto::v1::job_service_client::JobServiceClient;
+pub use sgwam_cli::client::{JobClient, SweepClient};
+use sgwam_cli::local_cluster::{ClusterSpec, CoordinatorOptions, LocalCluster, WorkerOptions};
 use sgwam_proto::v1::{GetJobRequest, Job, JobSpec, JobState, SubmitJobRequest};
-use tonic::transport::Channel;
 
 /// The bearer token of test clusters.
-pub const TOKEN: &str = "fault-test-token";
+pub const TOKEN: &str = "cluster-test-token";
 
-/// A job client with the token.
-pub type JobClient = JobServiceClient<
-    tonic::service::interceptor::InterceptedService<
-        Channel,
-        fn(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status>,
-    >,
->;
+/// How long a test waits for the coordinator to listen.
+const START_TIMEOUT: Duration = Duration::from_secs(60);
 
-/// Coordinator and workers of one test; every process is killed on drop.
+/// Coordinator and workers of one test.
 pub struct Cluster {
-    /// Logs, the database, checkpoints.
+    /// Logs (`<process>.log` and `.err`), the database, `out/` with the checkpoints.
     pub dir: PathBuf,
     /// `http://127.0.0.1:<port>`.
     pub address: String,
-    config: PathBuf,
-    coordinator: Option<Child>,
-    coordinator_starts: usize,
-    workers: BTreeMap<String, Child>,
+    /// The HTTP endpoint (dashboard, `/metrics`) of a cluster from [`Cluster::with_workers`].
+    pub http_url: Option<String>,
+    local: Option<LocalCluster>,
+    /// Variables set for every worker started from now on (object-store settings).
+    worker_env: Vec<(String, String)>,
 }
 
 impl Drop for Cluster {
     fn drop(&mut self) {
-        if let Some(mut child) = self.coordinator.take() {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-        for child in self.workers.values_mut() {
-            let _ = child.kill();
-            let _ = child.wait();
+        // The processes first, then their folder.
+        drop(self.local.take());
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.dir);
         }
     }
+}
+
+/// The folder of the workspace's built binaries: target/<profile>, above the test's `deps/`.
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("the test binary has a path");
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("tests run from target/<profile>/deps")
+        .to_path_buf()
 }
 
 /// A built binary of the workspace (`cargo build --workspace --bins` first).
 pub fn binary(name: &str) -> PathBuf {
-    // target/debug/deps/<test>-<hash> -> target/debug/<name>
-    let exe = std::env::current_exe().expect("the test binary has a path");
-    let path = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/debug")
-        .join(name);
-    assert!(
-        path.exists(),
-        "{} is missing: run `cargo build --workspace --bins` first",
-        path.display()
-    );
-    path
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|listener| listener.local_addr())
-        .map(|address| address.port())
-        .expect("a free loopback port")
-}
-
-fn log(dir: &Path, name: &str) -> Stdio {
-    Stdio::from(std::fs::File::create(dir.join(name)).expect("a log file"))
+    sgwam_cli::local_cluster::binary_in(&bin_dir(), name).unwrap_or_else(|error| panic!("{error}"))
 }
 
 impl Cluster {
-    /// A cluster in a fresh directory named after the test; `restart_yaml` is the `restart:`
-    /// section of the coordinator's config (indented by two spaces), or empty. The coordinator
-    /// is started; workers are started by name.
+    /// A cluster in a fresh directory named after the test; `restart_yaml` holds the lines of
+    /// the `restart:` section of the coordinator's config (indented by two spaces), or is
+    /// empty. The coordinator is started; workers are started by name.
     pub fn start(name: &str, heartbeat_timeout_ms: u64, restart_yaml: &str) -> Cluster {
+        #[derive(serde::Deserialize)]
+        struct Section {
+            restart: Option<serde_yaml::Mapping>,
+        }
+        let section: Section = serde_yaml::from_str(&format!("restart:\n{restart_yaml}\n"))
+            .unwrap_or_else(|error| panic!("restart settings `{restart_yaml}`: {error}"));
+        let restart = section.restart.unwrap_or_default();
+        Cluster::launch(
+            name,
+            CoordinatorOptions {
+                heartbeat_timeout_ms,
+                restart,
+                ..CoordinatorOptions::default()
+            },
+        )
+    }
+
+    /// A cluster with its HTTP endpoint and `workers` CPU workers (one libtorch thread each)
+    /// named `worker-0`, `worker-1`, ...
+    pub fn with_workers(name: &str, workers: usize) -> Cluster {
+        let mut cluster = Cluster::launch(
+            name,
+            CoordinatorOptions {
+                http: true,
+                ..CoordinatorOptions::default()
+            },
+        );
+        for rank in 0..workers {
+            cluster.start_worker(&format!("worker-{rank}"));
+        }
+        cluster
+    }
+
+    fn launch(name: &str, coordinator: CoordinatorOptions) -> Cluster {
         let dir = std::env::temp_dir().join(format!("sgwam-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).expect("the cluster directory");
-        let port = free_port();
-        let config = dir.join("coordinator.yaml");
-        let restart = if restart_yaml.is_empty() {
-            String::new()
-        } else {
-            format!("restart:\n{restart_yaml}\n")
-        };
-        let yaml = format!(
-            "grpc_addr: 127.0.0.1:{port}\nhttp_addr: null\n\
-             database_url: sqlite://{db}?mode=rwc\nauth_token: {TOKEN}\n\
-             heartbeat_interval_ms: 200\nheartbeat_timeout_ms: {heartbeat_timeout_ms}\n\
-             schedule_interval_ms: 200\noutput_root: {out}\n{restart}",
-            db = dir.join("jobs.db").display(),
-            out = dir.join("out").display(),
-        );
-        std::fs::write(&config, yaml).expect("the coordinator config");
-        let mut cluster = Cluster {
+        let local = LocalCluster::start(ClusterSpec {
+            bin_dir: bin_dir(),
+            dir: dir.clone(),
+            token: TOKEN.into(),
+            output_root: None,
+            coordinator,
+        })
+        .unwrap_or_else(|error| panic!("starting the cluster: {error}"));
+        Cluster {
             dir,
-            address: format!("http://127.0.0.1:{port}"),
-            config,
-            coordinator: None,
-            coordinator_starts: 0,
-            workers: BTreeMap::new(),
-        };
-        cluster.start_coordinator();
-        cluster
+            address: local.grpc_url(),
+            http_url: local.http_url(),
+            local: Some(local),
+            worker_env: Vec::new(),
+        }
+    }
+
+    fn local(&mut self) -> &mut LocalCluster {
+        self.local.as_mut().expect("a started cluster")
     }
 
     /// Starts the coordinator (again) on the same config, database and port.
     pub fn start_coordinator(&mut self) {
-        assert!(self.coordinator.is_none(), "the coordinator runs already");
-        let n = self.coordinator_starts;
-        self.coordinator_starts += 1;
-        let child = Command::new(binary("sgwam-coordinator"))
-            .arg("--config")
-            .arg(&self.config)
-            .stdout(log(&self.dir, &format!("coordinator-{n}.log")))
-            .stderr(log(&self.dir, &format!("coordinator-{n}.err")))
-            .spawn()
-            .expect("spawning the coordinator");
-        self.coordinator = Some(child);
+        self.local()
+            .start_coordinator()
+            .unwrap_or_else(|error| panic!("{error}"));
     }
 
     /// SIGKILLs the coordinator and waits until it is gone.
     pub fn kill_coordinator(&mut self) {
-        let mut child = self.coordinator.take().expect("a running coordinator");
-        child.kill().expect("SIGKILL");
-        child.wait().expect("reaping the coordinator");
+        self.local()
+            .kill_coordinator()
+            .unwrap_or_else(|error| panic!("{error}"));
+    }
+
+    /// Sets `vars` in the environment of the workers started after this call.
+    pub fn set_worker_env(&mut self, vars: Vec<(String, String)>) {
+        self.worker_env = vars;
     }
 
     /// Starts a CPU worker (one libtorch thread) registering as `worker_id`.
     pub fn start_worker(&mut self, worker_id: &str) {
-        let child = Command::new(binary("sgwam-worker"))
-            .args(["--coordinator", &self.address, "--device", "cpu"])
-            .args(["--threads", "1", "--worker-id", worker_id])
-            .env("SGWAM_AUTH_TOKEN", TOKEN)
-            .stdout(log(&self.dir, &format!("{worker_id}.log")))
-            .stderr(log(&self.dir, &format!("{worker_id}.err")))
-            .spawn()
-            .expect("spawning a worker");
-        self.workers.insert(worker_id.to_string(), child);
+        let options = WorkerOptions {
+            env: self.worker_env.clone(),
+            ..WorkerOptions::default()
+        };
+        self.local()
+            .start_worker(worker_id, &options)
+            .unwrap_or_else(|error| panic!("{error}"));
     }
 
     /// SIGKILLs a worker and waits until it is gone.
     pub fn kill_worker(&mut self, worker_id: &str) {
-        let mut child = self.workers.remove(worker_id).expect("a running worker");
-        child.kill().expect("SIGKILL");
-        child.wait().expect("reaping the worker");
+        self.local()
+            .kill_worker(worker_id)
+            .unwrap_or_else(|error| panic!("{error}"));
     }
 
-    /// A job client, once the coordinator answers.
-    pub async fn jobs(&self) -> JobClient {
-        let deadline = Instant::now() + Duration::from_secs(60);
-        loop {
-            if let Ok(channel) = Channel::from_shared(self.address.clone())
-                .expect("a valid URL")
-                .connect()
-                .await
-            {
-                return JobServiceClient::with_interceptor(channel, with_token as fn(_) -> _);
-            }
-            assert!(Instant::now() < deadline, "the coordinator did not come up");
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
+    /// A job client, once the coordinator listens.
+    pub async fn jobs(&mut self) -> JobClient {
+        self.local()
+            .jobs(START_TIMEOUT)
+            .await
+            .unwrap_or_else(|error| panic!("{error}"))
     }
-}
 
-fn with_token(mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-    let value = format!("Bearer {TOKEN}")
-        .parse()
-        .map_err(|_| tonic::Status::internal("token"))?;
-    request.metadata_mut().insert("authorization", value);
-    Ok(request)
+    /// A sweep client, once the coordinator listens.
+    pub async fn sweeps(&mut self) -> SweepClient {
+        self.local()
+            .sweeps(START_TIMEOUT)
+            .await
+            .unwrap_or_else(|error| panic!("{error}"))
+    }
+
+    /// Runs the `sgwam` CLI against this cluster to its end, whatever its status.
+    pub fn sgwam_output(&self, args: &[&str]) -> Output {
+        self.local
+            .as_ref()
+            .expect("a started cluster")
+            .sgwam()
+            .unwrap_or_else(|error| panic!("{error}"))
+            .args(args)
+            .output()
+            .expect("sgwam runs")
+    }
+
+    /// Runs the `sgwam` CLI against this cluster and returns its standard output; panics with
+    /// its standard error if it fails.
+    pub fn sgwam(&self, args: &[&str]) -> String {
+        let output = self.sgwam_output(args);
+        assert!(
+            output.status.success(),
+            "sgwam {args:?} failed: {}\n{}",
+            output.status,
+            String::from_utf8_lossy(&output.stderr)
+        );
+        String::from_utf8(output.stdout).expect("UTF-8 output")
+    }
+
+    /// Runs `sgwam args... --json` and returns its document.
+    pub fn sgwam_json(&self, args: &[&str]) -> serde_json::Value {
+        let mut args = args.to_vec();
+        args.push("--json");
+        let text = self.sgwam(&args);
+        serde_json::from_str(&text)
+            .unwrap_or_else(|error| panic!("sgwam {args:?} printed no JSON ({error}):\n{text}"))
+    }
 }
 
 /// Submits `spec` and returns the new job's id.

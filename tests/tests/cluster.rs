@@ -1,212 +1,77 @@
-//! A cluster on loopback: the real `sgwam-coordinator` and two `sgwam-worker` processes, and
-//! a real gRPC client. A job trains and succeeds with its metrics and checkpoints visible
-//! through the API; a second job is cancelled and the cancel reaches its workers.
+//! A cluster on loopback: the real `sgwam-coordinator` and two `sgwam-worker` processes, driven
+//! by the real `sgwam` CLI and a gRPC client. A job submitted with `sgwam submit --json` trains
+//! and succeeds (`sgwam wait` exits 0) with its metrics and checkpoints visible through the API
+//! and the CLI's `--json` documents; a second job is cancelled, the cancel reaches its workers
+//! and `sgwam wait` exits with the cancelled status; a CLI whose standard output is closed
+//! exits quietly.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use sgwam_proto::v1::job_service_client::JobServiceClient;
-use sgwam_proto::v1::{
-    CancelJobRequest, DeviceKind, GetJobRequest, GetMetricsRequest, Job, JobSpec, JobState,
-    ListCheckpointsRequest, SubmitJobRequest, TrainingConfig,
-};
-use tonic::transport::Channel;
+use sgwam_proto::v1::{GetMetricsRequest, JobState, ListCheckpointsRequest};
+use sgwam_tests::cluster::{Cluster, TOKEN, binary, terminal, wait_for};
 
-const TOKEN: &str = "cluster-test-token";
-
-struct Cluster {
-    dir: PathBuf,
-    children: Vec<Child>,
-    address: String,
-}
-
-impl Drop for Cluster {
-    fn drop(&mut self) {
-        for child in &mut self.children {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-    }
-}
-
-fn binary(name: &str) -> PathBuf {
-    // tests/…/target/debug/deps/cluster-xxxx -> target/debug/<name>
-    let exe = std::env::current_exe().unwrap();
-    let path = exe.parent().unwrap().parent().unwrap().join(name);
-    assert!(
-        path.exists(),
-        "{} is missing: run `cargo build --workspace --bins` first",
-        path.display()
-    );
+/// A job file for `sgwam submit`: two CPU ranks of the default (tiny) model.
+fn job_file(dir: &Path, name: &str, steps: u64, checkpoint_every: u64) -> PathBuf {
+    let path = dir.join(format!("{name}.yaml"));
+    std::fs::write(
+        &path,
+        format!(
+            "name: {name}\nworld_size: 2\ndevice: cpu\ncheckpoint_every: {checkpoint_every}\n\
+             training:\n  total_steps: {steps}\n  warmup_steps: 2\n  batch_size: 2\n"
+        ),
+    )
+    .unwrap();
     path
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn log(dir: &Path, name: &str) -> Stdio {
-    Stdio::from(std::fs::File::create(dir.join(name)).unwrap())
-}
-
-fn start_cluster(workers: usize) -> Cluster {
-    let dir = std::env::temp_dir().join(format!("sgwam-cluster-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let grpc = format!("127.0.0.1:{}", free_port());
-    let mut children = vec![
-        Command::new(binary("sgwam-coordinator"))
-            .args([
-                "--grpc-addr",
-                &grpc,
-                "--http-addr",
-                &format!("127.0.0.1:{}", free_port()),
-            ])
-            .arg("--database-url")
-            .arg(format!(
-                "sqlite://{}?mode=rwc",
-                dir.join("jobs.db").display()
-            ))
-            .arg("--output-root")
-            .arg(dir.join("out"))
-            .env("SGWAM_AUTH_TOKEN", TOKEN)
-            .stdout(log(&dir, "coordinator.log"))
-            .stderr(log(&dir, "coordinator.err"))
-            .spawn()
-            .unwrap(),
-    ];
-    let address = format!("http://{grpc}");
-    for rank in 0..workers {
-        children.push(
-            Command::new(binary("sgwam-worker"))
-                .args([
-                    "--coordinator",
-                    &address,
-                    "--device",
-                    "cpu",
-                    "--threads",
-                    "1",
-                ])
-                .env("SGWAM_AUTH_TOKEN", TOKEN)
-                .stdout(log(&dir, &format!("worker-{rank}.log")))
-                .stderr(log(&dir, &format!("worker-{rank}.err")))
-                .spawn()
-                .unwrap(),
-        );
-    }
-    Cluster {
-        dir,
-        children,
-        address,
-    }
-}
-
-type Client = JobServiceClient<
-    tonic::service::interceptor::InterceptedService<
-        Channel,
-        fn(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status>,
-    >,
->;
-
-fn with_token(mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-    request
-        .metadata_mut()
-        .insert("authorization", format!("Bearer {TOKEN}").parse().unwrap());
-    Ok(request)
-}
-
-async fn client(address: &str) -> Client {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        if let Ok(channel) = Channel::from_shared(address.to_string())
-            .unwrap()
-            .connect()
-            .await
-        {
-            return JobServiceClient::with_interceptor(channel, with_token as fn(_) -> _);
-        }
-        assert!(Instant::now() < deadline, "the coordinator did not come up");
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-}
-
-fn spec(name: &str, steps: u64, checkpoint_every: u64) -> JobSpec {
-    JobSpec {
-        name: name.into(),
-        world_size: Some(2),
-        device: DeviceKind::Cpu as i32,
-        checkpoint_every: Some(checkpoint_every),
-        training: Some(TrainingConfig {
-            total_steps: Some(steps),
-            warmup_steps: Some(2),
-            batch_size: Some(2),
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
-}
-
-async fn job(client: &mut Client, id: &str) -> Job {
-    client
-        .get_job(GetJobRequest { job_id: id.into() })
-        .await
-        .unwrap()
-        .into_inner()
-        .job
-        .unwrap()
-}
-
-async fn wait_for(
-    client: &mut Client,
-    id: &str,
-    timeout: Duration,
-    done: impl Fn(&Job) -> bool,
-) -> Job {
-    let deadline = Instant::now() + timeout;
-    loop {
-        let current = job(client, id).await;
-        if done(&current) {
-            return current;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "job {id} stuck in {:?}: {current:?}",
-            current.state
-        );
-        tokio::time::sleep(Duration::from_millis(250)).await;
-    }
-}
-
-fn terminal(job: &Job) -> bool {
-    matches!(
-        JobState::try_from(job.state),
-        Ok(JobState::Succeeded | JobState::Failed | JobState::Cancelled)
+/// `sgwam args...` with its standard output a pipe whose reader is gone (`| head -c1` once
+/// head has its byte): the status and standard error.
+fn sgwam_into_closed_pipe(cluster: &Cluster, args: &[&str]) -> (Option<i32>, String) {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let output = Command::new(binary("sgwam"))
+        .arg("--coordinator")
+        .arg(&cluster.address)
+        .args(args)
+        .env("SGWAM_AUTH_TOKEN", TOKEN)
+        .stdout(Stdio::from(writer))
+        .stderr(Stdio::piped())
+        .output()
+        .unwrap();
+    (
+        output.status.code(),
+        String::from_utf8_lossy(&output.stderr).into_owned(),
     )
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_job_trains_on_two_workers_and_a_cancel_reaches_them() {
-    let cluster = start_cluster(2);
-    let mut client = client(&cluster.address).await;
+    let mut cluster = Cluster::with_workers("cluster", 2);
+    let mut client = cluster.jobs().await;
 
-    let submitted = client
-        .submit_job(SubmitJobRequest {
-            spec: Some(spec("train", 8, 4)),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .job
-        .unwrap();
+    let file = job_file(&cluster.dir, "train", 8, 4);
+    let submitted = cluster.sgwam_json(&["submit", file.to_str().unwrap()]);
+    let job_id = submitted["job_id"].as_str().unwrap().to_string();
+    assert_eq!(submitted["state"], "queued", "{submitted}");
+    assert_eq!(submitted["world_size"], 2);
+    // `sgwam wait` returns once the job has ended, with status 0 for SUCCEEDED.
+    let waited = cluster.sgwam_output(&["wait", &job_id, "--timeout", "600", "--json"]);
+    assert_eq!(
+        waited.status.code(),
+        Some(0),
+        "{} (logs in {})",
+        String::from_utf8_lossy(&waited.stdout),
+        cluster.dir.display()
+    );
+    let ended: serde_json::Value = serde_json::from_slice(&waited.stdout).unwrap();
+    assert_eq!(ended["state"], "succeeded");
     let finished = wait_for(
         &mut client,
-        &submitted.job_id,
-        Duration::from_secs(600),
+        &job_id,
+        Duration::from_secs(10),
+        &cluster.dir,
         terminal,
     )
     .await;
@@ -218,10 +83,22 @@ async fn a_job_trains_on_two_workers_and_a_cancel_reaches_them() {
         cluster.dir.display()
     );
     assert_eq!(finished.worker_ids.len(), 2);
+    let got = cluster.sgwam_json(&["get", &job_id]);
+    assert_eq!(got["state"], "succeeded");
+    assert_eq!(got["progress"]["step"], 8);
+    assert_eq!(got["progress"]["total_steps"], 8);
+    let mut workers: Vec<&str> = got["worker_ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|id| id.as_str().unwrap())
+        .collect();
+    workers.sort();
+    assert_eq!(workers, ["worker-0", "worker-1"]);
 
     let metrics = client
         .get_metrics(GetMetricsRequest {
-            job_id: submitted.job_id.clone(),
+            job_id: job_id.clone(),
             max_points: 1000,
             ..Default::default()
         })
@@ -245,10 +122,34 @@ async fn a_job_trains_on_two_workers_and_a_cancel_reaches_them() {
         act.points.iter().map(|p| p.step).collect::<Vec<_>>(),
         (1..=8).collect::<Vec<_>>()
     );
+    // The CLI's document holds the same points.
+    let cli_metrics = cluster.sgwam_json(&["metrics", &job_id, "--names", "loss/act"]);
+    let series = &cli_metrics["series"][0];
+    assert_eq!(series["name"], "loss/act");
+    assert_eq!(
+        series["steps"],
+        serde_json::json!((1..=8).collect::<Vec<u64>>())
+    );
+    // serde_json's default float parsing may round the last bit; the printed text is exact.
+    let printed: Vec<f64> = series["values"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(printed.len(), act.points.len());
+    for (printed, point) in printed.iter().zip(&act.points) {
+        assert!(
+            (printed - point.value).abs() <= 1e-15 * point.value.abs(),
+            "step {}: {printed} != {}",
+            point.step,
+            point.value
+        );
+    }
 
     let checkpoints = client
         .list_checkpoints(ListCheckpointsRequest {
-            job_id: submitted.job_id.clone(),
+            job_id: job_id.clone(),
             run_id: None,
         })
         .await
@@ -268,30 +169,60 @@ async fn a_job_trains_on_two_workers_and_a_cancel_reaches_them() {
         assert!(checkpoint.manifest.files.contains_key("ema.safetensors"));
         assert!(checkpoint.manifest.files.contains_key("online.safetensors"));
     }
+    let cli_checkpoints = cluster.sgwam_json(&["checkpoints", &job_id]);
+    let uris: Vec<&str> = cli_checkpoints["checkpoints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["uri"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        uris,
+        checkpoints
+            .iter()
+            .map(|c| c.uri.as_str())
+            .collect::<Vec<_>>()
+    );
+
+    // A reader that closes the pipe early is not an error: status 0, nothing on stderr.
+    for args in [
+        vec!["metrics", job_id.as_str()],
+        vec!["metrics", job_id.as_str(), "--csv"],
+        vec!["get", job_id.as_str(), "--json"],
+    ] {
+        let (status, stderr) = sgwam_into_closed_pipe(&cluster, &args);
+        assert_eq!(status, Some(0), "sgwam {args:?}: {stderr}");
+        assert!(stderr.is_empty(), "sgwam {args:?} wrote: {stderr}");
+    }
 
     // A long job, cancelled while it runs: both workers stop and the job ends CANCELLED.
-    let long = client
-        .submit_job(SubmitJobRequest {
-            spec: Some(spec("long", 100_000, 0)),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .job
-        .unwrap();
-    wait_for(&mut client, &long.job_id, Duration::from_secs(300), |j| {
-        j.progress.as_ref().is_some_and(|p| p.step >= 1)
-    })
+    let file = job_file(&cluster.dir, "long", 100_000, 0);
+    let long = cluster.sgwam_json(&["submit", file.to_str().unwrap()]);
+    let long_id = long["job_id"].as_str().unwrap().to_string();
+    wait_for(
+        &mut client,
+        &long_id,
+        Duration::from_secs(300),
+        &cluster.dir,
+        |j| j.progress.as_ref().is_some_and(|p| p.step >= 1),
+    )
     .await;
+    // Still running: the wait runs out with status 5.
+    let timed_out = cluster.sgwam_output(&["wait", &long_id, "--timeout", "0.5"]);
+    assert_eq!(timed_out.status.code(), Some(5), "{timed_out:?}");
     let cancelled_at = Instant::now();
-    client
-        .cancel_job(CancelJobRequest {
-            job_id: long.job_id.clone(),
-            reason: "test".into(),
-        })
-        .await
-        .unwrap();
-    let ended = wait_for(&mut client, &long.job_id, Duration::from_secs(60), terminal).await;
+    let cancelled = cluster.sgwam_json(&["cancel", &long_id, "--reason", "test"]);
+    assert_eq!(cancelled["job_id"], long_id.as_str());
+    let waited = cluster.sgwam_output(&["wait", &long_id, "--timeout", "60"]);
+    assert_eq!(waited.status.code(), Some(4), "{waited:?}");
+    let ended = wait_for(
+        &mut client,
+        &long_id,
+        Duration::from_secs(10),
+        &cluster.dir,
+        terminal,
+    )
+    .await;
     assert_eq!(JobState::try_from(ended.state), Ok(JobState::Cancelled));
     // The workers learn it and stop training (they log the stopped run).
     let deadline = Instant::now() + Duration::from_secs(60);

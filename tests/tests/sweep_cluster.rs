@@ -13,13 +13,10 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use sgwam_proto::v1::job_service_client::JobServiceClient;
-use sgwam_proto::v1::sweep_service_client::SweepServiceClient;
 use sgwam_proto::v1::{
     GetMetricsRequest, GetSweepRequest, JobState, ListCheckpointsRequest, Sweep, SweepState,
 };
-use sgwam_tests::loopback::{LoopbackCluster, TOKEN};
-use tonic::transport::Channel;
+use sgwam_tests::cluster::{Cluster, SweepClient};
 
 const TOKENS: [u32; 4] = [1, 4, 8, 16];
 const LAMBDA_PRED: [f64; 2] = [0.0, 0.1];
@@ -44,34 +41,7 @@ fn sweep_file(dir: &Path) -> std::path::PathBuf {
     path
 }
 
-type Intercepted = tonic::service::interceptor::InterceptedService<
-    Channel,
-    fn(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status>,
->;
-
-fn with_token(mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-    request
-        .metadata_mut()
-        .insert("authorization", format!("Bearer {TOKEN}").parse().unwrap());
-    Ok(request)
-}
-
-async fn channel(address: &str) -> Channel {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        if let Ok(channel) = Channel::from_shared(address.to_string())
-            .unwrap()
-            .connect()
-            .await
-        {
-            return channel;
-        }
-        assert!(Instant::now() < deadline, "the coordinator did not come up");
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-}
-
-async fn get_sweep(client: &mut SweepServiceClient<Intercepted>, sweep_id: &str) -> Sweep {
+async fn get_sweep(client: &mut SweepClient, sweep_id: &str) -> Sweep {
     client
         .get_sweep(GetSweepRequest {
             sweep_id: sweep_id.into(),
@@ -118,11 +88,9 @@ fn cli_number(value: f64) -> String {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_token_count_by_lambda_pred_sweep_runs_to_the_end_and_its_table_is_right() {
     let started = Instant::now();
-    let cluster = LoopbackCluster::start("sgwam-sweep-cluster", 2);
-    let channel = channel(&cluster.grpc_url).await;
-    let mut sweeps =
-        SweepServiceClient::with_interceptor(channel.clone(), with_token as fn(_) -> _);
-    let mut jobs = JobServiceClient::with_interceptor(channel, with_token as fn(_) -> _);
+    let mut cluster = Cluster::with_workers("sweep-cluster", 2);
+    let mut sweeps = cluster.sweeps().await;
+    let mut jobs = cluster.jobs().await;
 
     let submitted = cluster.sgwam(&[
         "sweep",
@@ -296,6 +264,32 @@ async fn a_token_count_by_lambda_pred_sweep_runs_to_the_end_and_its_table_is_rig
         );
         let rank = ranked.iter().position(|(trial, _)| **trial == key).unwrap() + 1;
         assert_eq!(row[column("RANK")], rank.to_string(), "trial {key}");
+    }
+
+    // `sgwam sweep wait` on the ended sweep: status 0 (completed, no trial failed), and its
+    // document holds the same trials, values, ranks and best objectives.
+    let waited = cluster.sgwam_output(&["sweep", "wait", &sweep_id, "--json"]);
+    assert_eq!(waited.status.code(), Some(0), "{waited:?}");
+    let document: serde_json::Value = serde_json::from_slice(&waited.stdout).unwrap();
+    assert_eq!(document["state"], "completed");
+    assert_eq!(document["objective_metric"], "loss/total");
+    let trials = document["trials"].as_array().unwrap();
+    assert_eq!(trials.len(), 8);
+    for trial in trials {
+        let index = trial["trial_index"].as_u64().unwrap() as usize;
+        let key = index.to_string();
+        assert_eq!(trial["state"], "succeeded");
+        assert_eq!(trial["values"]["n_dynamics_tokens"], TOKENS[index / 2]);
+        assert_eq!(trial["values"]["lambda_pred"], LAMBDA_PRED[index % 2]);
+        // To the last bit but one: serde_json's default float parsing may round it.
+        let best = trial["best_objective"].as_f64().unwrap();
+        assert!(
+            (best - best_by_trial[&key]).abs() <= 1e-15 * best.abs(),
+            "trial {key}: {best} != {}",
+            best_by_trial[&key]
+        );
+        let rank = ranked.iter().position(|(trial, _)| **trial == key).unwrap() + 1;
+        assert_eq!(trial["rank"], rank, "trial {key}");
     }
 
     // The CSV export carries the same trials.

@@ -62,8 +62,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     })?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as u32;
     let workers = WorkerOptions {
-        device: "cpu".into(),
         threads: (cores / args.workers).max(1),
+        ..WorkerOptions::default()
     };
     cluster.start_workers(args.workers as usize, &workers)?;
     println!(
@@ -141,7 +141,8 @@ fn demo_spec(args: &DemoArgs) -> JobSpec {
         training: Some(TrainingConfig {
             backbone_preset: Some("tiny".into()),
             total_steps: Some(args.steps),
-            warmup_steps: Some((args.steps / 10).max(1)),
+            // A tenth of the run, so even a few-step demo reaches its peak rate.
+            warmup_steps: Some(args.steps / 10),
             batch_size: Some(args.batch_size),
             seed: Some(0),
             ..Default::default()

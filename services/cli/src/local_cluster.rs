@@ -116,6 +116,8 @@ pub struct WorkerOptions {
     pub device: String,
     /// libtorch intra-op threads (0: libtorch's default, one per core).
     pub threads: u32,
+    /// Variables added to the worker's environment (object-store credentials, ...).
+    pub env: Vec<(String, String)>,
 }
 
 impl Default for WorkerOptions {
@@ -123,6 +125,7 @@ impl Default for WorkerOptions {
         WorkerOptions {
             device: "cpu".into(),
             threads: 1,
+            env: Vec::new(),
         }
     }
 }
@@ -349,6 +352,7 @@ impl LocalCluster {
             .args(["--device", &options.device])
             .args(["--threads", &options.threads.to_string()])
             .args(["--worker-id", name])
+            .envs(options.env.iter().map(|(key, value)| (key, value)))
             .env("SGWAM_AUTH_TOKEN", &self.spec.token);
         let child = self.spawn(name, &mut command)?;
         self.workers.insert(name.to_string(), child);
