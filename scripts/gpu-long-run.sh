@@ -20,6 +20,7 @@
 # DEVICE (cuda) picks the device; the toy settings in tests/tests/gpu_long_run_script.rs run it
 # on CPU.
 set -uo pipefail
+root=$(cd "$(dirname "$0")/.." && pwd)
 bin=$(cd "${1:?usage: BIN_DIR WORK_DIR LIMIT_S}" && pwd)
 work=${2:?work dir}
 limit=${3:?time limit in seconds}
@@ -34,58 +35,36 @@ torch_lib=$(python3 -c 'import os, torch; print(os.path.join(os.path.dirname(tor
 pack() { # name
   [ -n "${PACK_TO:-}" ] || return 0
   mkdir -p "$work/pack"
-  cp "$work"/*.txt "$work"/*.json "$work"/*.log "$work"/run.yaml "$work/pack/" 2>/dev/null
+  cp "$work"/*.txt "$work"/*.json "$work"/*.log "$work/pack/" 2>/dev/null
+  [ -f "$work/run/config.yaml" ] && cp "$work/run/config.yaml" "$work/pack/run.yaml"
   [ -f "$work/run/metrics.jsonl" ] && cp "$work/run/metrics.jsonl" "$work/pack/"
   tar -czf "$PACK_TO/$1.tar.gz" -C "$work" pack
 }
-cache_of() { sed -n 's/^teacher cache: \([^ ]*\) .*/\1/p' "$1"; }
+# The teacher cache of a store, from the document `sgwam-dataset synth --json` wrote.
+cache_of() { python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["teacher_cache"] or "")' "$1" 2>/dev/null; }
 
 "$bin/sgwam-dataset" synth --out "$work/store" --episodes "${EPISODES:-800}" --seed 0 --image-size 128 \
-  --geometry-teacher 64 >"$work/synth.txt" 2>&1 &
+  --geometry-teacher 64 --json >"$work/synth.json" 2>"$work/synth.txt" &
 "$bin/sgwam-dataset" synth --out "$work/held" --episodes "${HELD_EPISODES:-80}" --seed 7 --image-size 128 \
-  --geometry-teacher 64 --threads 4 >"$work/held.txt" 2>&1 &
+  --geometry-teacher 64 --threads 4 --json >"$work/held.json" 2>"$work/held.txt" &
 wait
-cache=$(cache_of "$work/synth.txt")
-held_cache=$(cache_of "$work/held.txt")
+cache=$(cache_of "$work/synth.json")
+held_cache=$(cache_of "$work/held.json")
 [ -n "$cache" ] && [ -n "$held_cache" ] || { log "synth failed"; pack long; exit 1; }
 log "stores written"
 
-config() { # steps, warm-up steps, file
-  cat >"$3" <<EOF
-model:
-  backbone: {preset: tiny, embedding_init_std: 1.0}
-  n_dynamics_tokens: 8
-  geometry: {enabled: true, lambda: 0.1, teacher_dim: 64}
-  world_model: {enabled: true, lambda: 0.1, latent_dim: 32, depth: 2, heads: 2, delta: 8, ema_momentum: 0.999}
-  action_expert:
-    horizon: 8
-    action_dim: 7
-    width: 128
-    depth: 4
-    heads: 4
-    interleave_self_attention: true
-    tau_sampling: {kind: beta, alpha: 1.5, beta: 1.0, s: 0.999}
-    inference_steps: 10
-optim:
-  lr_vlm: 3.0e-4
-  lr_modules: 5.0e-4
-  lr_action_expert: 1.0e-3
-  warmup_steps: $2
-train:
-  total_steps: $1
-  batch_size: $batch
-  seed: 0
-  checkpoint_every: $1
-  precision: fp32
-data: {kind: store, url: $work/store, image_size: 128, threads: 8, teacher_cache: $cache}
-EOF
+# train STEPS WARMUP OUT [TIMEOUT_S]: the committed config (examples/long-run/sgwam_small.yaml)
+# with this run's length, batch, store and teacher cache (the resolved one is OUT/config.yaml).
+train() {
+  timeout "${4:-0}" "$bin/sgwam-trainer" train --config "$root/examples/long-run/sgwam_small.yaml" \
+    --out "$3" --device "$device" \
+    --set "train.total_steps=$1" --set "train.checkpoint_every=$1" --set "optim.warmup_steps=$2" \
+    --set "train.batch_size=$batch" --set "data.url=$work/store" --set "data.teacher_cache=$cache"
 }
 
 calibration=${CAL_STEPS:-60}
-config "$calibration" 1 "$work/calibration.yaml"
 started=$(date +%s)
-"$bin/sgwam-trainer" train --config "$work/calibration.yaml" --out "$work/calibration" --device "$device" \
-  >"$work/calibration.log" 2>&1
+train "$calibration" 1 "$work/calibration" >"$work/calibration.log" 2>&1
 rc=$?
 took=$(($(date +%s) - started))
 log "calibration: $calibration steps at batch $batch in ${took}s (rc $rc)"
@@ -98,10 +77,8 @@ if [ "$steps" -lt "${MIN_STEPS:-200}" ]; then
   pack long
   exit 0
 fi
-config "$steps" $((steps / 20 > 0 ? steps / 20 : 1)) "$work/run.yaml"
 log "training $steps steps for ~${train_s}s"
-timeout $((train_s + 60)) "$bin/sgwam-trainer" train --config "$work/run.yaml" --out "$work/run" \
-  --device "$device" >"$work/run.log" 2>&1
+train "$steps" $((steps / 20 > 0 ? steps / 20 : 1)) "$work/run" $((train_s + 60)) >"$work/run.log" 2>&1
 log "trained (rc $?)"
 pack trained
 checkpoint=$(ls -d "$work"/run/checkpoints/step-* 2>/dev/null | tail -1)

@@ -105,7 +105,9 @@ if [[ $stages == *,rep,* ]]; then
   log "rep: calibration, $calibration_steps steps"
   # The calibration writes the store that the real run then reuses; it skips the probe.
   env "${settings[@]}" STEPS=$calibration_steps PROBE=0 EVAL=0 scripts/replicate-ablations.sh "$rep/calibration" >"$work/calibration.log" 2>&1
-  took=$(sed -n 's/.*sweeps ended after \([0-9]*\) s/\1/p' "$rep/calibration/replicate.log")
+  # How long the calibration's sweeps trained, from the run's summary (`sgwam replicate`).
+  took=$(python3 -c 'import json, sys; print(round(json.load(open(sys.argv[1]))["training_seconds"]))' \
+    "$rep/calibration/replicate.json" 2>/dev/null)
   train_s=$(($(left) - ${REP_RESERVE_S:-100}))
   steps=$((calibration_steps * train_s / (${took:-0} > 0 ? took : 1)))
   steps=$((steps >= 100 ? steps / 10 * 10 : steps))
@@ -124,7 +126,8 @@ if [[ $stages == *,rep,* ]]; then
     "$bin/sgwam-trainer" export --checkpoint "$checkpoint" --out "$policies/$slug" >/dev/null 2>&1 &&
       echo "$name -> $slug ($(basename "$checkpoint"))"
   done | tee "$policies/index.txt"
-  cp -r "$rep/out/sweeps" "$rep/out/variants.tsv" "$rep/out/replicate.log" "$work/calibration.txt" "$policies/"
+  cp -r "$rep/out/sweeps" "$rep/out/variants.tsv" "$rep/out/replicate.log" "$rep/out/replicate.json" \
+    "$work/calibration.txt" "$policies/"
   [ -d "$rep/out/probe" ] && cp -r "$rep/out/probe" "$policies/"
   pack policies
   if [ -f "$rep/out/replication.md" ]; then

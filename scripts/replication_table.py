@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
-"""Tables of scripts/replicate-ablations.sh.
+"""The tables of a replication (`sgwam replicate`, scripts/replicate-ablations.sh).
 
-    replication_table.py variants OUT_DIR   # name, job id, final checkpoint of every trial (TSV)
-    replication_table.py table OUT_DIR      # the success-rate, grasp-rate, loss and probe tables (Markdown)
+    replication_table.py OUT_DIR   # the success-rate, grasp-rate, loss and probe tables (Markdown)
 
-`variants` names each trial from its swept values (sweeps/*.csv, `sgwam sweep export`) and
-finds the last checkpoint the worker wrote under runs/job-<id>. `table` reads each trial's
-eval/<name>/eval.json (`sgwam-policy eval`), eval/random/eval.json (the floor) and
-probe/<name>.json (`sgwam-trainer probe`).
+The variants and their order come from OUT_DIR/variants.tsv (each trial's name in the spec,
+its job and final checkpoint), each trial's swept values and final losses from
+sweeps/*.csv (`sgwam sweep export`), its rates from eval/<name>/eval.json (`sgwam-policy
+eval`), the floor's from eval/random/eval.json, and its probe from probe/<name>.json
+(`sgwam-trainer probe`).
 """
 
 import csv
@@ -23,54 +23,21 @@ def truthy(text):
     return text.strip().lower() == "true"
 
 
-def trial_name(sweep, row):
-    """The variant a trial is, in the paper's terms."""
-    if sweep == "modules":
-        geo, wm = truthy(row["geometry_enabled"]), truthy(row["world_model_enabled"])
-        return {
-            (True, True): "SG-WAM",
-            (False, True): "no geo",
-            (True, False): "no WM",
-            (False, False): "neither",
-        }[(geo, wm)]
-    if sweep == "tokens":
-        return f"N_q={row['n_dynamics_tokens']}"
-    if sweep == "null_action":
-        return "null-action"
-    if sweep == "conditioning":
-        expert = row["model.action_expert.interleave_self_attention"]
-        attention = "interleaved" if truthy(expert) else "all cross"
-        return (
-            f"emb {row['model.backbone.embedding_init_std']}, "
-            f"depth {row['model.action_expert.depth']}, {attention}"
-        )
-    raise ValueError(f"unknown sweep {sweep}")
-
-
 def trials(out):
-    """(sweep, name, row) of every trial, in the order the paper's tables list them."""
-    found = []
-    for sweep in ["modules", "tokens", "null_action", "conditioning"]:
-        path = out / "sweeps" / f"{sweep}.csv"
-        if not path.exists():
-            continue
+    """(sweep, name, row) of every trial, in variants.tsv's order; row is its sweeps/*.csv row."""
+    rows = {}
+    for path in sorted((out / "sweeps").glob("*.csv")):
         with path.open() as f:
             for row in csv.DictReader(f):
-                found.append((sweep, trial_name(sweep, row), row))
-    order = ["SG-WAM", "no geo", "no WM", "neither", "N_q=1", "N_q=4", "N_q=16", "null-action"]
-    return sorted(found, key=lambda t: order.index(t[1]) if t[1] in order else len(order))
-
-
-def last_checkpoint(out, job_id):
-    runs = sorted((out / "runs" / f"job-{job_id}").glob("**/step-*"))
-    runs = [r for r in runs if r.is_dir() and not r.name.endswith(".tmp")]
-    return str(runs[-1]) if runs else ""
-
-
-def variants(out):
-    print("name\tjob\tcheckpoint")
-    for _, name, row in trials(out):
-        print(f"{name}\t{row['job_id']}\t{last_checkpoint(out, row['job_id'])}")
+                rows[row["job_id"]] = (path.stem, row)
+    found = []
+    with (out / "variants.tsv").open() as f:
+        for variant in csv.DictReader(f, delimiter="\t"):
+            # A trial the training deadline cancelled before it started has no job.
+            unlaunched = (None, {"job_id": "-", "state": "not launched", "step": "0"})
+            sweep, row = rows.get(variant["job"], unlaunched) if variant["job"] else unlaunched
+            found.append((sweep, variant["name"], row))
+    return found
 
 
 def rates(path, kind="rates"):
@@ -158,10 +125,9 @@ def rate_table(out, found, kind):
 
 
 def main():
-    if len(sys.argv) != 3 or sys.argv[1] not in ("variants", "table"):
+    if len(sys.argv) != 2:
         sys.exit(__doc__)
-    out = Path(sys.argv[2])
-    {"variants": variants, "table": table}[sys.argv[1]](out)
+    table(Path(sys.argv[1]))
 
 
 if __name__ == "__main__":

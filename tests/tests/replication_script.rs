@@ -1,7 +1,8 @@
-//! `scripts/replicate-ablations.sh` end to end at toy scale: the real coordinator and two CPU
-//! workers run its three sweeps (module ablation, token count, null-action), every trial is
-//! probed on a held-out store, evaluated closed loop with a random-weight floor, and
-//! `replication.md` tabulates them.
+//! `scripts/replicate-ablations.sh` (`sgwam replicate` on examples/replication/ablations.yaml,
+//! then the tables) end to end at toy scale: the real coordinator and two CPU workers run its
+//! three default sweeps (module ablation, token count, null-action), every trial is probed on a
+//! held-out store, evaluated closed loop with a random-weight floor, and `replication.md`
+//! tabulates them.
 //!
 //! Checked against what the trials really did: every trial succeeded at the step budget, the
 //! switched-off modules report no loss (no `loss/geo` without geometry, no `loss/pred`
@@ -84,6 +85,38 @@ fn the_replication_script_trains_evaluates_and_tabulates_every_variant() {
     let rows = variant_rows(&out);
     let names: Vec<&str> = rows.iter().map(|r| r[0].as_str()).collect();
     assert_eq!(names, VARIANTS);
+    // The run's summary: every sweep completed with every trial succeeded, and the variants
+    // under their spec names with the checkpoints of variants.tsv.
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("replicate.json")).unwrap())
+            .unwrap();
+    let sweeps: Vec<(&str, &str, &str)> = summary["sweeps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            (
+                s["name"].as_str().unwrap(),
+                s["state"].as_str().unwrap(),
+                s["outcome"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        sweeps,
+        [
+            ("modules", "completed", "succeeded"),
+            ("tokens", "completed", "succeeded"),
+            ("null_action", "completed", "succeeded"),
+        ]
+    );
+    assert!(summary["training_seconds"].as_f64().unwrap() > 0.0);
+    for (variant, row) in summary["variants"].as_array().unwrap().iter().zip(&rows) {
+        assert_eq!(variant["name"], row[0].as_str());
+        assert_eq!(variant["job_id"], row[1].as_str());
+        assert_eq!(variant["checkpoint"], row[2].as_str());
+        assert_eq!(variant["state"], "succeeded");
+    }
     for row in &rows {
         assert!(
             row[2].ends_with("step-00000003")

@@ -90,6 +90,32 @@ fn synth_inspect_stats_validate_and_a_damaged_shard() {
 }
 
 #[test]
+fn synth_json_names_the_store_and_its_geometry_teacher_cache() {
+    let path = temp_path("cli-json");
+    let url = path.to_str().unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_sgwam-dataset"))
+        .args(["synth", "--out", url, "--episodes", "2", "--suite", "goal"])
+        .args(["--image-size", "32", "--geometry-teacher", "8", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let document: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(document["store"], url);
+    assert_eq!(document["episodes"], 2);
+    assert!(document["frames"].as_u64().unwrap() > 0, "{document}");
+    let cache = document["teacher_cache"].as_str().unwrap();
+    assert!(
+        cache.starts_with(&format!("{url}/teacher-cache/")),
+        "{cache}"
+    );
+    assert!(std::path::Path::new(cache).join("cache.json").exists());
+}
+
+#[test]
 fn teacher_init_and_teacher_cache_build_resume_and_replace_a_cache() {
     let root = temp_path("cli-teacher");
     let store = root.join("store");

@@ -73,12 +73,8 @@ pub fn prepare(dir: &Path, sgwam_dataset: &Path) -> anyhow::Result<DemoData> {
             "16",
         ],
     )?;
-    let teacher_cache_url = cache
-        .lines()
-        .find_map(|line| line.strip_prefix("teacher cache: "))
-        .and_then(|rest| rest.split(" (").next())
-        .context("sgwam-dataset teacher-cache printed no cache URL")?
-        .to_string();
+    let teacher_cache_url =
+        teacher_cache_url(&cache).context("sgwam-dataset teacher-cache printed no cache URL")?;
     println!(
         "demo: teacher features of every main-view frame cached at {teacher_cache_url} \
          ({:.0} s for store, teacher and cache)",
@@ -88,6 +84,17 @@ pub fn prepare(dir: &Path, sgwam_dataset: &Path) -> anyhow::Result<DemoData> {
         store_url,
         teacher_cache_url,
     })
+}
+
+/// The cache URL of the `teacher cache: URL (...)` line that `sgwam-dataset teacher-cache` and
+/// `sgwam-dataset synth --geometry-teacher` print.
+pub fn teacher_cache_url(output: &str) -> Option<String> {
+    output
+        .lines()
+        .find_map(|line| line.strip_prefix("teacher cache: "))
+        .and_then(|rest| rest.split(" (").next())
+        .filter(|url| !url.is_empty())
+        .map(str::to_string)
 }
 
 /// Runs `sgwam-dataset args` and returns its standard output; fails with its output.
@@ -110,4 +117,21 @@ fn run(binary: &Path, args: &[&str]) -> anyhow::Result<String> {
 
 fn last_line(text: &str) -> &str {
     text.lines().last().unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_cache_url_is_read_from_its_line() {
+        let synth = "wrote runs/store: 8 episodes, 600 frames, 40 tasks, 1 shards\n\
+                     teacher cache: runs/store/teacher-cache/ab12 (simulator geometry teacher, \
+                     [64, 64] per frame); set it as the job's teacher_cache_url\n";
+        assert_eq!(
+            teacher_cache_url(synth).as_deref(),
+            Some("runs/store/teacher-cache/ab12")
+        );
+        assert_eq!(teacher_cache_url("wrote runs/store: 8 episodes\n"), None);
+    }
 }

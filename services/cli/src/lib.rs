@@ -4,8 +4,8 @@
 //! files, formatting answers for people ([`format`], [`sweep_format`]) or programs
 //! ([`json`], `--json`), and the exit statuses of the waits ([`outcome`]).
 //!
-//! [`demo`] runs `sgwam demo` on a [`local_cluster`]: the real coordinator and worker binaries
-//! on loopback, the launcher the workspace tests use too.
+//! [`demo`] runs `sgwam demo` and [`replicate`] `sgwam replicate` on a [`local_cluster`]: the
+//! real coordinator and worker binaries on loopback, the launcher the workspace tests use too.
 //!
 //! - [`client`]: the connection to the coordinator, with the bearer token on every call.
 //! - [`commands`], [`sweep_commands`]: the job and sweep subcommands, each a call or two and
@@ -27,6 +27,7 @@ pub mod json;
 pub mod local_cluster;
 pub mod outcome;
 pub mod output;
+pub mod replicate;
 pub mod sweep_commands;
 pub mod sweep_file;
 pub mod sweep_format;

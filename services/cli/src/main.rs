@@ -8,6 +8,7 @@ use clap::{Args, Parser, Subcommand};
 use sgwam_cli::client::{connect, connect_sweeps, coordinator_url};
 use sgwam_cli::commands::{self, MetricsArgs, WaitArgs};
 use sgwam_cli::outcome::{EXIT_CODES_HELP, EXIT_ERROR, Outcome};
+use sgwam_cli::replicate::ReplicateArgs;
 use sgwam_cli::sweep_commands;
 
 #[derive(Debug, Parser)]
@@ -157,6 +158,10 @@ enum Command {
         #[arg(long, default_value_t = 4)]
         batch_size: u32,
     },
+    /// The small-scale replication of the paper's ablations from a spec
+    /// (examples/replication/ablations.yaml): synthetic stores, a local cluster running the
+    /// spec's sweeps, then a probe and a closed-loop evaluation of every trial.
+    Replicate(Box<ReplicateArgs>),
     /// Cancel a job.
     Cancel {
         /// Job id.
@@ -279,6 +284,9 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         };
         return done(sgwam_cli::demo::run(args).await);
     }
+    if let Command::Replicate(args) = cli.command {
+        return done(sgwam_cli::replicate::run(*args).await);
+    }
     let address = coordinator_url(cli.coordinator.as_deref());
     let token = cli.token.as_deref();
     let ca_cert = cli.ca_cert.as_deref();
@@ -352,6 +360,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             done(commands::cancel(&mut client, &id, &reason, output.json).await)
         }
         Command::Demo { .. }
+        | Command::Replicate(_)
         | Command::Sweep { .. }
         | Command::Serve { .. }
         | Command::Eval { .. } => unreachable!("handled above"),

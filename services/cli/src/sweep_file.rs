@@ -21,7 +21,12 @@ pub fn read_sweep_file(path: &Path) -> anyhow::Result<SweepSpec> {
 
 /// Parses sweep-file text.
 pub fn parse_sweep_spec(text: &str) -> anyhow::Result<SweepSpec> {
-    let mut document: Value = serde_yaml::from_str(text)?;
+    sweep_spec_from_value(serde_yaml::from_str(text)?)
+}
+
+/// A sweep file's document, already parsed as YAML, as a spec (what [`parse_sweep_spec`] does
+/// after parsing; a document that is part of a larger file goes through here).
+pub fn sweep_spec_from_value(mut document: Value) -> anyhow::Result<SweepSpec> {
     if let Some(parameters) = document
         .get_mut("parameters")
         .and_then(Value::as_sequence_mut)

@@ -52,6 +52,23 @@ pub struct SynthArgs {
     /// expert recovers from a miss (DART); 0 executes what is recorded.
     #[arg(long, default_value_t = 0.0)]
     perturbation: f32,
+    /// Print one JSON document (the store, its counts, its teacher cache) instead of the
+    /// lines for people.
+    #[arg(long)]
+    json: bool,
+}
+
+/// What `synth --json` prints.
+#[derive(Debug, serde::Serialize)]
+struct SynthJson<'a> {
+    /// Where the store is.
+    store: &'a str,
+    episodes: usize,
+    frames: u64,
+    tasks: usize,
+    shards: usize,
+    /// The geometry teacher's cache, with `--geometry-teacher`: the job's `teacher_cache_url`.
+    teacher_cache: Option<String>,
 }
 
 /// Parses `png`, `raw`, `jpeg` or `jpeg:90`.
@@ -115,6 +132,25 @@ pub fn run(args: SynthArgs) -> anyhow::Result<ExitCode> {
         write_synthetic_store_with_geometry(&args.out, &config, |done| bar.set_position(done))
             .with_context(|| format!("writing synthetic store to {}", args.out))?;
     bar.finish_and_clear();
+    let teacher_cache = match args.geometry_teacher {
+        Some(dim) => Some(
+            write_geometry_teacher_cache(&args.out, &manifest, &geometry, dim)
+                .context("writing the geometry teacher's cache")?,
+        ),
+        None => None,
+    };
+    if args.json {
+        let document = SynthJson {
+            store: &args.out,
+            episodes: manifest.episodes.len(),
+            frames: manifest.total_frames,
+            tasks: manifest.tasks.len(),
+            shards: manifest.shards.len(),
+            teacher_cache,
+        };
+        println!("{}", serde_json::to_string_pretty(&document)?);
+        return Ok(ExitCode::SUCCESS);
+    }
     println!(
         "wrote {}: {} episodes, {} frames, {} tasks, {} shards",
         args.out,
@@ -123,9 +159,7 @@ pub fn run(args: SynthArgs) -> anyhow::Result<ExitCode> {
         manifest.tasks.len(),
         manifest.shards.len()
     );
-    if let Some(dim) = args.geometry_teacher {
-        let url = write_geometry_teacher_cache(&args.out, &manifest, &geometry, dim)
-            .context("writing the geometry teacher's cache")?;
+    if let (Some(url), Some(dim)) = (teacher_cache, args.geometry_teacher) {
         println!(
             "teacher cache: {url} (simulator geometry teacher, [64, {dim}] per frame); set it \
              as the job's teacher_cache_url"
