@@ -139,7 +139,7 @@ impl DataPipeline {
                     Err(panic) => {
                         anyhow::bail!(
                             "the data prefetch thread panicked: {}",
-                            panic_message(&panic)
+                            panic_message(&*panic)
                         );
                     }
                 }
@@ -216,13 +216,13 @@ fn joined(handle: JoinHandle<anyhow::Result<PreparedBatch>>) -> anyhow::Result<P
     handle.join().unwrap_or_else(|panic| {
         Err(anyhow::anyhow!(
             "a batch-building thread panicked: {}",
-            panic_message(&panic)
+            panic_message(&*panic)
         ))
     })
 }
 
 /// A panic's message, when it has one.
-fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> &str {
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> &str {
     panic
         .downcast_ref::<String>()
         .map(String::as_str)
