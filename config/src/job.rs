@@ -106,6 +106,28 @@ pub struct JobConfigError {
     pub message: String,
 }
 
+impl JobConfigError {
+    /// The job-spec field to fix, relative to the spec (`training.warmup_steps`,
+    /// `overrides["optim.adamw.beta2"]`, `teacher_cache_url`). A key the job did not set is
+    /// named where it can be set: its `TrainingConfig` field if it has one, else an override
+    /// of its path.
+    pub fn spec_field(&self) -> String {
+        let override_field = |path: &str| format!("overrides[{path:?}]");
+        match &self.origin {
+            Origin::Training(name) => format!("training.{name}"),
+            Origin::Override(path) => override_field(path),
+            Origin::DatasetUrl => "dataset_url".into(),
+            Origin::TeacherCacheUrl => "teacher_cache_url".into(),
+            Origin::CheckpointEvery => "checkpoint_every".into(),
+            Origin::Default => match training_field_of(&self.key) {
+                Some(name) => format!("training.{name}"),
+                None if self.key.is_empty() => "training".into(),
+                None => override_field(&self.key),
+            },
+        }
+    }
+}
+
 fn describe(key: &str, message: &str) -> String {
     if key.is_empty() {
         message.to_string()
@@ -351,6 +373,7 @@ mod tests {
             .unwrap_err();
         assert_eq!(err.key, "optim.warmup_steps");
         assert_eq!(err.origin, Origin::Default);
+        assert_eq!(err.spec_field(), "training.warmup_steps");
         assert!(err.to_string().contains("20 warm-up steps"), "{err}");
         let err = job(
             &[("total_steps", json!(10)), ("warmup_steps", json!(10))],
@@ -366,6 +389,7 @@ mod tests {
         .resolve()
         .unwrap_err();
         assert_eq!(err.origin, Origin::Override("optim.warmup_steps".into()));
+        assert_eq!(err.spec_field(), r#"overrides["optim.warmup_steps"]"#);
     }
 
     #[test]

@@ -15,6 +15,8 @@
 //!   known scheme), judged from its text.
 //! - [`job`]: a job of the job API (its `TrainingConfig` fields, URLs and overrides) resolved
 //!   into a checked [`TrainConfig`], with the one mapping from those fields to config paths.
+//! - `proto` (feature `proto`): a `sgwam.v1.JobSpec` as a [`JobConfig`], for the coordinator
+//!   and the CLI's `submit --dry-run`.
 //! - [`error`]: [`ConfigError`], the file a config came from and its key at fault.
 //!
 //! Every struct denies unknown fields, and every error names its key by dotted path
@@ -27,6 +29,8 @@ pub mod error;
 pub mod job;
 pub mod model;
 pub mod overrides;
+#[cfg(feature = "proto")]
+pub mod proto;
 pub mod qwen3_5;
 pub mod retention;
 pub mod schedule;

@@ -12,6 +12,15 @@ pub fn read_job_file(path: &Path) -> anyhow::Result<JobSpec> {
     parse_job_spec(&text).with_context(|| format!("invalid job file {}", path.display()))
 }
 
+/// The trainer config the coordinator resolves for `spec` (the same `sgwam-config`
+/// resolution), as YAML: what `sgwam submit --dry-run` prints. A bad key is named as SubmitJob
+/// names it: the spec field that set it and its dotted config path.
+pub fn resolved_config_yaml(spec: &JobSpec) -> anyhow::Result<String> {
+    let config = sgwam_config::proto::resolve_job(spec)
+        .map_err(|error| anyhow::anyhow!("spec.{}: {error}", error.spec_field()))?;
+    Ok(serde_yaml::to_string(&config)?)
+}
+
 /// Parses job-file text. serde_yaml's errors name the key path and the line
 /// (`training: unknown field `lamda_geo`, expected one of ... at line 3 column 3`).
 pub fn parse_job_spec(text: &str) -> anyhow::Result<JobSpec> {
@@ -40,6 +49,29 @@ mod tests {
         assert_eq!(training.n_dynamics_tokens, Some(4));
         assert_eq!(training.geometry_enabled, Some(false));
         assert_eq!(spec.overrides["optim.beta2"], "0.95");
+    }
+
+    #[test]
+    fn a_dry_run_prints_the_resolved_config_or_names_the_bad_key() {
+        let spec = parse_job_spec(
+            "name: x\ncheckpoint_every: 5\ntraining:\n  total_steps: 40\n  warmup_steps: 4\n\
+             overrides:\n  optim.adamw.beta2: \"0.99\"\n",
+        )
+        .unwrap();
+        let yaml = resolved_config_yaml(&spec).unwrap();
+        let config = sgwam_config::TrainConfig::from_yaml_str(&yaml).unwrap();
+        assert_eq!(config.train.total_steps, 40);
+        assert_eq!(config.train.checkpoint_every, 5);
+        assert_eq!(config.optim.adamw.beta2, 0.99);
+        let short = parse_job_spec("name: x\ntraining:\n  total_steps: 10\n").unwrap();
+        let error = resolved_config_yaml(&short).unwrap_err().to_string();
+        assert!(
+            error.starts_with(
+                "spec.training.warmup_steps: invalid config key `optim.warmup_steps`: 20 \
+                 warm-up steps"
+            ),
+            "{error}"
+        );
     }
 
     #[test]

@@ -77,6 +77,10 @@ enum Command {
     Submit {
         /// The job file.
         file: PathBuf,
+        /// Print the trainer config the job resolves to (YAML) and submit nothing; a bad key
+        /// is named as SubmitJob would name it.
+        #[arg(long, conflicts_with = "json")]
+        dry_run: bool,
         #[command(flatten)]
         output: JsonFlag,
     },
@@ -287,6 +291,16 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     if let Command::Replicate(args) = cli.command {
         return done(sgwam_cli::replicate::run(*args).await);
     }
+    if let Command::Submit {
+        file,
+        dry_run: true,
+        ..
+    } = &cli.command
+    {
+        let spec = sgwam_cli::job_file::read_job_file(file)?;
+        print!("{}", sgwam_cli::job_file::resolved_config_yaml(&spec)?);
+        return Ok(ExitCode::SUCCESS);
+    }
     let address = coordinator_url(cli.coordinator.as_deref());
     let token = cli.token.as_deref();
     let ca_cert = cli.ca_cert.as_deref();
@@ -314,7 +328,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     }
     let mut client = connect(&address, token, ca_cert).await?;
     match cli.command {
-        Command::Submit { file, output } => {
+        Command::Submit { file, output, .. } => {
             done(commands::submit(&mut client, &file, output.json).await)
         }
         Command::List {

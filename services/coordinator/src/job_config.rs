@@ -5,41 +5,14 @@
 //! its path before the job is queued, and again when it schedules a run: the workers receive
 //! the resolved config and parse nothing else.
 
-use serde_json::Value;
-use sgwam_config::{JobConfig, JobConfigError, TrainConfig};
-use sgwam_proto::v1::{JobSpec, TrainingConfig};
+use sgwam_config::{JobConfigError, TrainConfig};
+use sgwam_proto::v1::JobSpec;
 
 use crate::ids::JobId;
 
-/// What `spec` sets of its training config, in `sgwam-config`'s terms.
-pub fn job_config(spec: &JobSpec) -> JobConfig {
-    JobConfig {
-        training: spec.training.as_ref().map(set_fields).unwrap_or_default(),
-        dataset_url: spec.dataset_url.clone(),
-        teacher_cache_url: spec.teacher_cache_url.clone(),
-        checkpoint_every: spec.checkpoint_every,
-        overrides: spec
-            .overrides
-            .iter()
-            .map(|(path, value)| (path.clone(), value.clone()))
-            .collect(),
-    }
-}
-
-/// The set fields of `training`, by proto field name.
-fn set_fields(training: &TrainingConfig) -> Vec<(String, Value)> {
-    let Value::Object(fields) = serde_json::to_value(training).expect("a plain message") else {
-        unreachable!("a message serializes to an object")
-    };
-    fields
-        .into_iter()
-        .filter(|(_, value)| !value.is_null())
-        .collect()
-}
-
 /// The job's checked trainer config.
 pub fn resolve(spec: &JobSpec) -> Result<TrainConfig, JobConfigError> {
-    job_config(spec).resolve()
+    sgwam_config::proto::resolve_job(spec)
 }
 
 /// Where the job's checkpoints go: its `output_url`, else `<output_root>/job-<id>`.
@@ -54,27 +27,9 @@ pub fn output_url(spec: &JobSpec, output_root: &str, job_id: JobId) -> String {
 mod tests {
     use std::collections::HashMap;
 
-    use sgwam_config::job::training_field_path;
+    use sgwam_proto::v1::TrainingConfig;
 
     use super::*;
-
-    /// Every field of the proto's `TrainingConfig` has a config path and every mapped name
-    /// is a proto field: the mapping cannot drift from the API.
-    #[test]
-    fn every_training_config_field_is_mapped() {
-        let Value::Object(fields) = serde_json::to_value(TrainingConfig::default()).unwrap() else {
-            panic!("not an object")
-        };
-        for name in fields.keys() {
-            assert!(training_field_path(name).is_some(), "{name} has no path");
-        }
-        for (name, _) in sgwam_config::job::TRAINING_FIELDS {
-            assert!(
-                fields.contains_key(*name),
-                "{name} is no TrainingConfig field"
-            );
-        }
-    }
 
     #[test]
     fn set_fields_and_overrides_resolve_into_the_trainer_config() {

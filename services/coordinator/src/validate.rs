@@ -7,10 +7,9 @@
 
 use std::fmt;
 
-use sgwam_config::job::training_field_of;
+use sgwam_config::JobConfigError;
 use sgwam_config::overrides::parse_path;
 use sgwam_config::store_url::store_url_problem;
-use sgwam_config::{JobConfigError, Origin};
 use sgwam_proto::v1::{DeviceKind, JobSpec};
 
 use crate::job_config;
@@ -159,21 +158,8 @@ fn override_field(path: &str) -> String {
 }
 
 /// The spec field (relative to `spec`) that set the config key at fault, and the message
-/// naming the key's config path. A key the spec did not set is named where it can be set: its
-/// `training` field if it has one, else an override of its path.
+/// naming the key's config path.
 fn config_violation(error: &JobConfigError) -> (String, String) {
-    let field = match &error.origin {
-        Origin::Training(name) => format!("training.{name}"),
-        Origin::Override(path) => override_field(path),
-        Origin::DatasetUrl => "dataset_url".into(),
-        Origin::TeacherCacheUrl => "teacher_cache_url".into(),
-        Origin::CheckpointEvery => "checkpoint_every".into(),
-        Origin::Default => match training_field_of(&error.key) {
-            Some(name) => format!("training.{name}"),
-            None if error.key.is_empty() => "training".into(),
-            None => override_field(&error.key),
-        },
-    };
     let message = if error.key.is_empty() {
         shown_message(&error.message)
     } else {
@@ -183,7 +169,7 @@ fn config_violation(error: &JobConfigError) -> (String, String) {
             shown_message(&error.message)
         )
     };
-    (field, message)
+    (error.spec_field(), message)
 }
 
 /// A config error's message as the answer carries it: at most 512 characters (it quotes
