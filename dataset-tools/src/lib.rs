@@ -45,7 +45,7 @@ pub use normalize::{Normalization, Normalizer};
 pub use sample::{ACTION_DIM, Action, Batch, Sample, TeacherFeatures};
 pub use store::{
     ImageOrientation, Manifest, StoreLocation, StoreReader, StoreWriter, WriterConfig,
-    is_local_url, store_url_problem, validate_store,
+    is_local_url, local_path, store_url_problem, validate_store,
 };
 pub use teacher_cache::TeacherCache;
 

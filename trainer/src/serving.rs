@@ -14,7 +14,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use sgwam_dataset::{ImageSize, Normalizer, StoreLocation, StoreReader, is_local_url};
+use sgwam_dataset::{ImageSize, Normalizer, StoreLocation, StoreReader, local_path};
 use tch::{Device, Kind};
 
 use crate::baselines::{BaselineBatchBuilder, BaselinePolicy};
@@ -120,9 +120,8 @@ pub fn export_policy(
     tokenizer: Option<&Path>,
     url: &str,
 ) -> anyhow::Result<()> {
-    if is_local_url(url) {
-        let dir = Path::new(url.strip_prefix("file://").unwrap_or(url));
-        return Ok(policy.export_deployed(dir, tokenizer)?);
+    if let Some(dir) = local_path(url) {
+        return Ok(policy.export_deployed(&dir, tokenizer)?);
     }
     let target = StoreLocation::open(url, false)?;
     let staging = LocalCopy::new("export").context("staging the export")?;
@@ -150,8 +149,7 @@ enum PolicySource {
 
 impl PolicySource {
     fn open(location: &str) -> anyhow::Result<PolicySource> {
-        if is_local_url(location) {
-            let dir = PathBuf::from(location.strip_prefix("file://").unwrap_or(location));
+        if let Some(dir) = local_path(location) {
             if dir.join(DEPLOYED_WEIGHTS).exists() {
                 return Ok(PolicySource::Export { dir, _copy: None });
             }

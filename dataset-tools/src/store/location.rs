@@ -27,8 +27,8 @@ pub fn is_local_url(url: &str) -> bool {
     local_path(url).is_some()
 }
 
-/// The local path of a plain path or `file://` URL.
-fn local_path(url: &str) -> Option<PathBuf> {
+/// The local path of a plain path or `file://` URL; `None` for any other URL.
+pub fn local_path(url: &str) -> Option<PathBuf> {
     match url.split_once("://") {
         None => Some(PathBuf::from(url)),
         Some(("file", rest)) => Some(PathBuf::from(rest)),

@@ -13,7 +13,7 @@ pub mod shard;
 pub mod validate;
 pub mod writer;
 
-pub use location::{STORE_URL_SCHEMES, StoreLocation, is_local_url, store_url_problem};
+pub use location::{STORE_URL_SCHEMES, StoreLocation, is_local_url, local_path, store_url_problem};
 pub use manifest::{
     EpisodeEntry, ImageOrientation, MANIFEST_FILE, Manifest, SegmentEntry, ShardEntry, TaskEntry,
 };

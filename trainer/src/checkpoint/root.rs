@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use sgwam_dataset::{StoreLocation, is_local_url};
+use sgwam_dataset::{StoreLocation, local_path};
 use tch::Tensor;
 
 use super::remote::{self, LocalCopy};
@@ -19,11 +19,6 @@ use super::{
 pub enum CheckpointRoot {
     Local(PathBuf),
     Remote(StoreLocation),
-}
-
-/// The local path of a plain path or `file://` URL.
-fn local_path(url: &str) -> Option<PathBuf> {
-    is_local_url(url).then(|| PathBuf::from(url.strip_prefix("file://").unwrap_or(url)))
 }
 
 impl CheckpointRoot {

@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use sgwam_dataset::{StoreLocation, is_local_url};
+use sgwam_dataset::{StoreLocation, local_path};
 use sgwam_trainer::checkpoint::CheckpointRoot;
 use sgwam_trainer::collective::{TcpCollective, TcpCollectiveConfig};
 use sgwam_trainer::train::trainer::default_source;
@@ -151,8 +151,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
 /// Writes `name` into the run directory `out` (a local directory, created if needed, or an
 /// object-store prefix).
 fn write_run_file(out: &str, name: &str, bytes: Vec<u8>) -> anyhow::Result<()> {
-    if is_local_url(out) {
-        let dir = PathBuf::from(out.strip_prefix("file://").unwrap_or(out));
+    if let Some(dir) = local_path(out) {
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let path = dir.join(name);
         return std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()));

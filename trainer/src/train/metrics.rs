@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
-use sgwam_dataset::{StoreLocation, is_local_url};
+use sgwam_dataset::{StoreLocation, local_path};
 
 use crate::checkpoint::LocalCopy;
 
@@ -103,8 +103,8 @@ impl JsonlSink {
     /// Appends to the file at `url`: a local path, `file://`, or an object on an object store
     /// (its earlier lines are kept, so a resumed run continues the file).
     pub fn open_url(url: &str) -> anyhow::Result<Self> {
-        if is_local_url(url) {
-            return Self::create(Path::new(url.strip_prefix("file://").unwrap_or(url)));
+        if let Some(path) = local_path(url) {
+            return Self::create(&path);
         }
         let (parent, name) = url
             .rsplit_once('/')
