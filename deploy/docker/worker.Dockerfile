@@ -43,7 +43,8 @@ COPY --from=torch /opt/torch /opt/torch
 ENV LIBTORCH=/opt/torch/torch
 WORKDIR /src
 COPY . .
-# Object-store backends of the dataset loader (crate features of sgwam-dataset).
+# Object-store backends (crate features of sgwam-dataset): stores, teacher caches, checkpoints
+# and exported policies on s3://.
 ARG CARGO_FEATURES=sgwam-dataset/s3
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
     --mount=type=cache,target=/src/target \

@@ -11,7 +11,9 @@ checkpoint_every: 100
 # dataset_url: empty means the embedded synthetic demo set
 # teacher_cache_url: the URL `sgwam-dataset teacher-cache` prints for the store; the geometry
 #   loss on a store needs it (`sgwam demo` builds one from a random-weight VGGT teacher)
-# output_url: empty means <coordinator output_root>/job-<id>
+# output_url: where checkpoints go: a path, file://, or s3:// (gs://, az://) when the workers are
+#   built with that feature (cargo --features sgwam-dataset/s3); empty means
+#   <coordinator output_root>/job-<id>
 training:
   backbone_preset: tiny
   n_dynamics_tokens: 8
