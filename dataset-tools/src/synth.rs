@@ -187,8 +187,8 @@ impl ExecutionNoise {
         }
         if self.left > 0 {
             self.left -= 1;
-            for d in 0..3 {
-                action[d] = DRIFT_SPEED * self.direction[d];
+            for (command, direction) in action.iter_mut().zip(self.direction) {
+                *command = DRIFT_SPEED * direction;
             }
         }
         action
