@@ -5,18 +5,25 @@
 //!   bit for bit; a disk error fails a job at once with its reason, and so does a store that
 //!   does not exist;
 //! - a coordinator killed and started again mid-job loses nothing: the workers reconnect and
-//!   carry on, and the metric history is whole (one branch, no gaps, no duplicates).
+//!   carry on, and the metric history is whole (one branch, no gaps, no duplicates);
+//! - a job that checkpoints to `s3://` (a real S3-compatible server, moto's) and loses its
+//!   worker resumes from its S3 checkpoint to the uninterrupted run's parameters, and
+//!   retention deletes there; `sgwam-trainer train --out s3://…` stops, resumes and ends the
+//!   same way, its metrics file continued on the store.
 
 use std::collections::HashMap;
 use std::path::Path;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use sgwam_dataset::StoreLocation;
 use sgwam_proto::v1::{
     DeviceKind, GetMetricsRequest, JobSpec, JobState, ListCheckpointsRequest, ListJobsRequest,
     SeriesPoint, TrainingConfig,
 };
-use sgwam_tests::cluster::{Cluster, JobClient, job, submit, terminal, wait_for};
+use sgwam_tests::cluster::{Cluster, JobClient, binary, job, submit, terminal, wait_for};
 use sgwam_tests::read_tensors;
+use sgwam_tests::s3::S3Server;
+use sgwam_trainer::checkpoint::CheckpointRoot;
 
 const JOB_TIMEOUT: Duration = Duration::from_secs(600);
 
@@ -260,7 +267,8 @@ async fn kill_a_rank(
         j.progress.as_ref().is_some_and(|p| p.step >= kill_at)
     })
     .await;
-    let victim = running.worker_ids[(seed / 7 % 2) as usize].clone();
+    let ranks = running.worker_ids.len() as u64;
+    let victim = running.worker_ids[(seed / 7 % ranks) as usize].clone();
     let at_step = running.progress.as_ref().map_or(0, |p| p.step);
     cluster.kill_worker(&victim);
     let killed_at = Instant::now();
@@ -467,4 +475,166 @@ async fn a_coordinator_killed_and_restarted_mid_job_loses_nothing() {
         STEPS,
         series.len()
     );
+}
+
+/// A root on the test's S3 server, opened in this process.
+fn s3_root(s3: &S3Server, prefix: &str) -> (CheckpointRoot, StoreLocation) {
+    let location = StoreLocation::open_with_options(&s3.url(prefix), false, &s3.options())
+        .expect("the S3 server's bucket");
+    (CheckpointRoot::Remote(location.clone()), location)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_checkpointing_to_s3_resumes_from_s3_after_a_kill_and_retires_there() {
+    const STEPS: u64 = 10;
+    const EVERY: u64 = 2;
+    let s3 = S3Server::start("sgwam-runs");
+    let mut cluster = Cluster::start("kill-s3", 2_000, "  peer_failure_grace_ms: 500");
+    cluster.set_worker_env(s3.env());
+    for id in ["s3-1", "s3-2"] {
+        cluster.start_worker(id);
+    }
+    let mut client = cluster.jobs().await;
+    let logs = cluster.dir.clone();
+
+    let reference = submit(&mut client, spec("s3-reference", 1, STEPS, EVERY)).await;
+    let done = wait_for(&mut client, &reference, JOB_TIMEOUT, &logs, terminal).await;
+    assert_eq!(done.state, JobState::Succeeded as i32, "{done:?}");
+
+    let mut on_s3 = spec("s3-killed", 1, STEPS, EVERY);
+    on_s3.output_url = s3.url("jobs/killed");
+    let killed = submit(&mut client, on_s3).await;
+    // After the checkpoints of steps 2 and 4, so the restart has one on S3 to resume from.
+    let seed = seed();
+    let kill_at = 5 + seed % 3;
+    let kill = kill_a_rank(&mut cluster, &mut client, &killed, kill_at, seed, false).await;
+    let done = wait_for(&mut client, &killed, JOB_TIMEOUT, &logs, terminal).await;
+    assert_eq!(
+        done.state,
+        JobState::Succeeded as i32,
+        "{done:?} (logs in {})",
+        logs.display()
+    );
+    assert_eq!(done.run_id, 1, "exactly one restart");
+    let resumed_from = assert_one_branch_equal_to(&mut client, &reference, &killed, &[0, 1]).await;
+    assert!(
+        resumed_from >= EVERY && resumed_from <= kill.at_step + EVERY,
+        "resumed from step {resumed_from}, killed at {}",
+        kill.at_step
+    );
+
+    // The coordinator records the S3 URIs, and retention (the default keeps the last two)
+    // left exactly those checkpoints in the bucket.
+    let records = client
+        .list_checkpoints(ListCheckpointsRequest {
+            job_id: killed.clone(),
+            run_id: None,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .checkpoints;
+    let listed: Vec<(u64, &str)> = records.iter().map(|r| (r.step, r.uri.as_str())).collect();
+    // The object-store client blocks on a runtime of its own: off this test's runtime.
+    let (url, options) = (s3.url("jobs/killed"), s3.options());
+    let (root, steps, dirs, from_s3) = tokio::task::spawn_blocking(move || {
+        let location = StoreLocation::open_with_options(&url, false, &options).unwrap();
+        let root = CheckpointRoot::Remote(location.clone());
+        let (steps, dirs) = (root.steps().unwrap(), location.list_dirs("").unwrap());
+        let from_s3 = root.read(STEPS).unwrap();
+        (root, steps, dirs, from_s3)
+    })
+    .await
+    .unwrap();
+    let kept = [STEPS - EVERY, STEPS];
+    let expected: Vec<(u64, String)> = kept
+        .iter()
+        .map(|&step| (step, root.checkpoint_url(step)))
+        .collect();
+    assert_eq!(
+        listed,
+        expected
+            .iter()
+            .map(|(step, uri)| (*step, uri.as_str()))
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(steps, kept);
+    assert_eq!(
+        dirs,
+        ["step-00000008", "step-00000010"],
+        "retired checkpoints are gone from the bucket, objects and all"
+    );
+
+    // The final parameters, read back from S3, are the uninterrupted run's bit for bit.
+    let expected = final_checkpoint(&mut client, &reference, STEPS).await;
+    let online = assert_same_tensors(Path::new(&expected), &from_s3.dir, "online.safetensors");
+    let ema = assert_same_tensors(Path::new(&expected), &from_s3.dir, "ema.safetensors");
+    println!(
+        "worker {} SIGKILLed at step {}: resumed from {} (step {resumed_from}); final online \
+         ({online} tensors) and EMA ({ema} tensors) parameters on S3 bit-identical to the \
+         uninterrupted run",
+        kill.victim,
+        kill.at_step,
+        root.checkpoint_url(resumed_from)
+    );
+}
+
+/// `sgwam-trainer train` with `args` (the demo config), its AWS settings from `s3`.
+fn trainer_cli(s3: &S3Server, args: &[&str]) {
+    let output = std::process::Command::new(binary("sgwam-trainer"))
+        .arg("train")
+        .args(["--device", "cpu", "--set", "train.batch_size=2", "--set"])
+        .args(["optim.warmup_steps=1", "--set", "train.checkpoint_every=2"])
+        .args(args)
+        .envs(s3.env())
+        .output()
+        .expect("running sgwam-trainer");
+    assert!(
+        output.status.success(),
+        "sgwam-trainer train {args:?}: {}\n{}",
+        output.status,
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+#[test]
+fn the_trainer_cli_stops_and_resumes_on_s3_with_its_metrics_file_continued() {
+    let s3 = S3Server::start("sgwam-cli");
+    let local = std::env::temp_dir().join(format!("sgwam-cli-s3-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&local);
+    // The same two runs (4 steps, then resumed to 6) in a local directory and on S3: a
+    // resume that missed its checkpoint would train from scratch and end elsewhere.
+    let run = s3.url("runs/demo");
+    for out in [local.to_str().unwrap(), run.as_str()] {
+        trainer_cli(&s3, &["--out", out, "--steps", "4"]);
+        trainer_cli(&s3, &["--out", out, "--steps", "6", "--resume"]);
+    }
+
+    let (root, location) = s3_root(&s3, "runs/demo");
+    let checkpoints = root.child("checkpoints");
+    assert_eq!(
+        checkpoints.steps().unwrap(),
+        [4, 6],
+        "retention kept the last two"
+    );
+    let expected = local.join("checkpoints/step-00000006");
+    let resumed = checkpoints.read(6).unwrap();
+    assert_same_tensors(&expected, &resumed.dir, "online.safetensors");
+    assert_same_tensors(&expected, &resumed.dir, "ema.safetensors");
+    // One line per step, the resumed run's appended to the first run's, as the local run's.
+    let lines = |text: &str| -> Vec<u64> {
+        text.lines()
+            .map(|line| {
+                serde_json::from_str::<serde_json::Value>(line).unwrap()["step"]
+                    .as_u64()
+                    .unwrap()
+            })
+            .collect()
+    };
+    let metrics = String::from_utf8(location.get("metrics.jsonl").unwrap().unwrap()).unwrap();
+    assert_eq!(lines(&metrics), [1, 2, 3, 4, 5, 6]);
+    let local_metrics = std::fs::read_to_string(local.join("metrics.jsonl")).unwrap();
+    assert_eq!(lines(&local_metrics), lines(&metrics));
+    assert!(location.exists("config.yaml").unwrap());
+    let _ = std::fs::remove_dir_all(&local);
 }

@@ -1,7 +1,9 @@
 //! Parity of the Rust Qwen3.5 backbone with transformers on a random small model that
 //! `tests/python/qwen3_5_fixture.py` creates: 2 Gated DeltaNet + 2 gated-attention layers,
 //! a 2-block vision tower with an 8x8 learned position grid, two images per sample (one
-//! non-square) and a padded batch of two instructions of different lengths.
+//! non-square) and a padded batch of two instructions of different lengths. The same random
+//! model, as a pretrained backbone, shows a checkpoint is served, probed and exported after the
+//! backbone's folder is gone.
 
 use std::path::Path;
 
@@ -297,4 +299,90 @@ fn tempdir(name: &str) -> std::path::PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
+}
+
+/// Two camera views and an instruction the fixture's tokenizer splits into its own merges.
+fn observation() -> sgwam_trainer::serving::PolicyInput {
+    let view = |salt: u8| sgwam_dataset::RgbImage {
+        height: 32,
+        width: 32,
+        data: (0..32 * 32 * 3)
+            .map(|i: u32| (i as u8).wrapping_mul(salt))
+            .collect(),
+    };
+    sgwam_trainer::serving::PolicyInput {
+        images: vec![view(7), view(13)],
+        instruction: "pick up the red block and place it on the plate".into(),
+        state: Vec::new(),
+    }
+}
+
+#[test]
+fn a_checkpoint_serves_probes_and_exports_after_its_backbone_folder_is_deleted() {
+    use sgwam_trainer::checkpoint::{CheckpointRoot, open_checkpoint};
+    use sgwam_trainer::serving::{ServedPolicy, export_policy, policy_from_checkpoint};
+    use sgwam_trainer::train::config::DataConfig;
+    use sgwam_trainer::train::probe::ConditioningProbe;
+    use sgwam_trainer::train::trainer::checkpoint_tokenizer_file;
+    use sgwam_trainer::train::{TrainConfig, Trainer};
+
+    let scratch = tempdir("served-without-backbone");
+    let backbone = scratch.join("backbone");
+    std::fs::create_dir_all(&backbone).unwrap();
+    for entry in std::fs::read_dir(fixture().join("model")).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), backbone.join(entry.file_name())).unwrap();
+    }
+    let tokenizer = std::fs::read(backbone.join("tokenizer.json")).unwrap();
+    let mut config = TrainConfig::demo();
+    config.model.backbone.pretrained = Some(backbone.clone());
+    config.train.batch_size = 2;
+    config.optim.warmup_steps = 0;
+    config.data = DataConfig::Synthetic {
+        episodes: 4,
+        image_size: 32,
+        seed: 2,
+    };
+    let mut trainer = Trainer::new(config, Device::Cpu).unwrap();
+    trainer.train_step().unwrap();
+    let url = trainer
+        .save_checkpoint(&CheckpointRoot::local(scratch.join("checkpoints")))
+        .unwrap();
+    let predict = |policy: &ServedPolicy| {
+        tch::manual_seed(3);
+        policy.predict(&[observation()]).unwrap()
+    };
+    let expected = predict(&ServedPolicy::load(&url, Device::Cpu, None).unwrap());
+
+    std::fs::remove_dir_all(&backbone).unwrap();
+    let checkpoint = open_checkpoint(&url).unwrap();
+    assert_eq!(
+        std::fs::read(checkpoint.file_path("tokenizer.json").unwrap()).unwrap(),
+        tokenizer,
+        "the checkpoint holds the backbone's tokenizer unchanged"
+    );
+    assert!(checkpoint.has_file("backbone_config.json"));
+    let served = ServedPolicy::load(&url, Device::Cpu, None).unwrap();
+    let trained = trainer.policy.variables();
+    for (name, tensor) in served.policy.variables() {
+        assert!(
+            tensor.equal(&trained[&name]),
+            "{name} is not the trained value"
+        );
+    }
+    assert_eq!(predict(&served), expected);
+
+    let mut probe = ConditioningProbe::with_data(&checkpoint, None, 2, Device::Cpu).unwrap();
+    let report = probe.run(1).unwrap();
+    assert_eq!(report.samples, 2);
+
+    let (policy, config) = policy_from_checkpoint(&checkpoint, Device::Cpu).unwrap();
+    let export = scratch.join("export");
+    let tokenizer_file = checkpoint_tokenizer_file(&checkpoint, &config).unwrap();
+    export_policy(&policy, tokenizer_file.as_deref(), export.to_str().unwrap()).unwrap();
+    let exported = ServedPolicy::load(export.to_str().unwrap(), Device::Cpu, None).unwrap();
+    // The export has no store statistics and keeps images at their size: compare it with
+    // the checkpoint's policy on inputs already at the training size.
+    assert_eq!(predict(&exported), expected);
+    let _ = std::fs::remove_dir_all(&scratch);
 }
