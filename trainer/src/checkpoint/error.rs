@@ -85,8 +85,9 @@ pub enum CheckpointError {
     Store {
         dir: PathBuf,
         file: String,
+        /// Boxed: an object store's error is large, and every other variant is small.
         #[source]
-        source: sgwam_dataset::DatasetError,
+        source: Box<sgwam_dataset::DatasetError>,
     },
     #[error("checkpoint {dir}: cannot serialize tensors into {file}: {source}")]
     Torch {
@@ -117,7 +118,11 @@ impl CheckpointError {
         file: &str,
     ) -> impl FnOnce(sgwam_dataset::DatasetError) -> Self {
         let (dir, file) = (dir.to_path_buf(), file.to_string());
-        move |source| Self::Store { dir, file, source }
+        move |source| Self::Store {
+            dir,
+            file,
+            source: Box::new(source),
+        }
     }
 
     /// The same error naming `dir` as the checkpoint: a checkpoint of an object store is
