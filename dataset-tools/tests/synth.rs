@@ -6,7 +6,9 @@ mod common;
 
 use common::temp_path;
 use sgwam_dataset::sim::{SimConfig, Suite, TabletopSim};
-use sgwam_dataset::synth::{SynthConfig, generate_episode, write_synthetic_store};
+use sgwam_dataset::synth::{
+    SynthConfig, SyntheticEpisode, generate_episode, write_synthetic_store,
+};
 use sgwam_dataset::{ImageSize, StoreReader, validate_store};
 
 fn config(threads: usize) -> SynthConfig {
@@ -17,6 +19,18 @@ fn config(threads: usize) -> SynthConfig {
         threads,
         ..SynthConfig::default()
     }
+}
+
+/// A simulator in the state `episode` started from, at `config`'s image size.
+fn replay(config: &SynthConfig, episode: &SyntheticEpisode) -> TabletopSim {
+    TabletopSim::new(
+        SimConfig {
+            image_size: config.image_size,
+            max_steps: config.max_steps,
+        },
+        episode.suite.task(episode.task_id),
+        episode.seed,
+    )
 }
 
 #[test]
@@ -44,14 +58,7 @@ fn synthetic_store_round_trips_and_replays() {
             episode.frames.len() as u64
         );
         // Replay the stored actions from the episode's seed: every frame matches.
-        let mut sim = TabletopSim::new(
-            SimConfig {
-                image_size: 32,
-                max_steps: config.max_steps,
-            },
-            episode.suite.task(episode.task_id),
-            episode.seed,
-        );
+        let mut sim = replay(&config, &episode);
         for frame in 0..episode.frames.len() as u64 {
             let record = reader.read_frame(index, frame).unwrap();
             let observation = sim.observe();
@@ -214,14 +221,7 @@ fn perturbed_demonstrations_record_commands_that_the_noise_moved_off_their_path(
     };
     for index in 0..4u64 {
         let episode = generate_episode(&config, index).unwrap();
-        let mut sim = TabletopSim::new(
-            SimConfig {
-                image_size: 32,
-                max_steps: config.max_steps,
-            },
-            episode.suite.task(episode.task_id),
-            episode.seed,
-        );
+        let mut sim = replay(&config, &episode);
         let mut drift = 0.0f32;
         for frame in &episode.frames {
             let state = &sim.observe().state;
