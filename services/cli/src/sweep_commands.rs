@@ -149,7 +149,8 @@ pub async fn wait(
     Ok(outcome)
 }
 
-async fn get(client: &mut SweepClient, sweep_id: &str) -> anyhow::Result<Sweep> {
+/// The sweep `sweep_id` as the coordinator has it now.
+pub(crate) async fn get(client: &mut SweepClient, sweep_id: &str) -> anyhow::Result<Sweep> {
     client
         .get_sweep(GetSweepRequest {
             sweep_id: sweep_id.to_string(),

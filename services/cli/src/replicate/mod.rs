@@ -29,16 +29,16 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use serde::Serialize;
 use sgwam_proto::v1::{
-    CancelSweepRequest, DeviceKind, GetSweepRequest, ListCheckpointsRequest, SubmitSweepRequest,
-    Sweep, SweepState,
+    CancelSweepRequest, DeviceKind, ListCheckpointsRequest, SubmitSweepRequest, Sweep, SweepState,
 };
 
-use crate::client::{JobClient, SweepClient};
+use crate::client::JobClient;
 use crate::commands::status_error;
 use crate::local_cluster::{
     ClusterSpec, CoordinatorOptions, LocalCluster, WorkerOptions, binary_in, current_bin_dir,
 };
 use crate::outcome::Outcome;
+use crate::sweep_commands;
 use crate::sweep_format::{sweep_csv, sweep_state_name, sweep_table};
 use spec::{ReplicationSpec, RunSettings, SpecSweep, read_spec, resolve, selected};
 use tasks::{Task, run_all};
@@ -464,7 +464,8 @@ async fn train(
         cluster.check_running()?;
         let mut running = 0;
         for id in &ids {
-            if get_sweep(&mut sweep_client, id).await?.state == SweepState::Running as i32 {
+            if sweep_commands::get(&mut sweep_client, id).await?.state == SweepState::Running as i32
+            {
                 running += 1;
             }
         }
@@ -497,7 +498,7 @@ async fn train(
     let mut summaries = Vec::new();
     let mut variants = Vec::new();
     for (entry, id) in sweeps.iter().zip(&ids) {
-        let sweep = get_sweep(&mut sweep_client, id).await?;
+        let sweep = sweep_commands::get(&mut sweep_client, id).await?;
         let name = &entry.sweep.name;
         let path = |extension: &str| out.join("sweeps").join(format!("{name}.{extension}"));
         std::fs::write(
@@ -534,18 +535,6 @@ async fn train(
         sweeps: summaries,
         variants,
     })
-}
-
-async fn get_sweep(client: &mut SweepClient, sweep_id: &str) -> anyhow::Result<Sweep> {
-    client
-        .get_sweep(GetSweepRequest {
-            sweep_id: sweep_id.to_string(),
-        })
-        .await
-        .map_err(status_error)?
-        .into_inner()
-        .sweep
-        .context("the coordinator returned no sweep")
 }
 
 /// A trial under its spec name, with its job's last checkpoint.
