@@ -22,6 +22,24 @@ pub enum ConfigError {
 }
 
 impl ConfigError {
+    /// Deserializes `T`, naming a bad value by its dotted path; `root` names the document
+    /// itself when the fault is at its top.
+    pub fn deserialize_keyed<'de, T, D>(deserializer: D, root: &str) -> Result<T, ConfigError>
+    where
+        T: serde::Deserialize<'de>,
+        D: serde::Deserializer<'de>,
+        D::Error: std::fmt::Display,
+    {
+        serde_path_to_error::deserialize(deserializer).map_err(|err| {
+            let key = err.path().to_string();
+            ConfigError::Invalid {
+                file: None,
+                key: if key == "." { root.into() } else { key },
+                message: err.into_inner().to_string(),
+            }
+        })
+    }
+
     /// A config value that is wrong, named by its key path (e.g. `model.world_model.lambda`).
     pub fn invalid(key: &str, message: impl Into<String>) -> Self {
         ConfigError::Invalid {

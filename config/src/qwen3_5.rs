@@ -178,14 +178,7 @@ impl Qwen3_5Config {
     /// Parses and validates a `config.json` document.
     pub fn from_json_str(text: &str) -> Result<Self, ConfigError> {
         let deserializer = &mut serde_json::Deserializer::from_str(text);
-        let config: Self = serde_path_to_error::deserialize(deserializer).map_err(|err| {
-            let key = err.path().to_string();
-            ConfigError::Invalid {
-                file: None,
-                key: if key == "." { "<root>".into() } else { key },
-                message: err.into_inner().to_string(),
-            }
-        })?;
+        let config: Self = ConfigError::deserialize_keyed(deserializer, "<root>")?;
         config.validate()?;
         Ok(config)
     }

@@ -264,14 +264,7 @@ impl TrainConfig {
         D: serde::Deserializer<'de>,
         D::Error: std::fmt::Display,
     {
-        let config: Self = serde_path_to_error::deserialize(deserializer).map_err(|err| {
-            let key = err.path().to_string();
-            ConfigError::Invalid {
-                file: None,
-                key: if key == "." { String::new() } else { key },
-                message: err.into_inner().to_string(),
-            }
-        })?;
+        let config: Self = ConfigError::deserialize_keyed(deserializer, "")?;
         config.validate()?;
         Ok(config)
     }

@@ -64,14 +64,9 @@ fn shown(location: &StoreLocation) -> PathBuf {
 /// up, then the manifest.
 pub(super) fn upload(root: &StoreLocation, local: &Path, step: u64) -> Result<(), CheckpointError> {
     let name = step_dir_name(step);
+    remove(root, &name)?;
     let target = root.child(&name);
     let at = shown(&target);
-    target
-        .delete(MANIFEST_FILE)
-        .map_err(CheckpointError::store(&at, MANIFEST_FILE))?;
-    target
-        .delete_prefix("")
-        .map_err(CheckpointError::store(&at, "."))?;
     let mut files = Vec::new();
     for entry in std::fs::read_dir(local).map_err(CheckpointError::io(local, ".", "list"))? {
         let entry = entry.map_err(CheckpointError::io(local, ".", "list"))?;

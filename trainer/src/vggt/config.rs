@@ -177,14 +177,7 @@ impl VggtConfig {
     /// Parses and validates a `config.json` document.
     pub fn from_json_str(text: &str) -> Result<Self, ModelError> {
         let deserializer = &mut serde_json::Deserializer::from_str(text);
-        let config: Self = serde_path_to_error::deserialize(deserializer).map_err(|err| {
-            let key = err.path().to_string();
-            ModelError::Config {
-                file: None,
-                key: if key == "." { "<root>".into() } else { key },
-                message: err.into_inner().to_string(),
-            }
-        })?;
+        let config: Self = sgwam_config::ConfigError::deserialize_keyed(deserializer, "<root>")?;
         config.validate()?;
         Ok(config)
     }
