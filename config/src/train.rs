@@ -96,6 +96,10 @@ pub struct LoopConfig {
     /// their own while the device trains; 0 prepares each batch on the training thread.
     /// Either way the batches, their order and the resume cursor are the same.
     pub prefetch_batches: usize,
+    /// On a GPU, send the views' bytes and resize, normalise and patchify them there (the
+    /// same patches within one level of rounding); false patchifies on the host, as the CPU
+    /// always does.
+    pub preprocess_on_device: bool,
     /// Which activations the online forward keeps for the backward pass.
     pub activation_checkpointing: ActivationCheckpointing,
 }
@@ -147,6 +151,7 @@ impl Default for LoopConfig {
             checkpoint_retention: RetentionPolicy::default(),
             precision: Precision::Fp32,
             prefetch_batches: 2,
+            preprocess_on_device: true,
             activation_checkpointing: ActivationCheckpointing::Off,
         }
     }

@@ -9,7 +9,8 @@ use std::path::Path;
 
 use sgwam_tests::{cached_fixture, read_tensors, relative_error, valid_rows};
 use sgwam_trainer::preprocess::{
-    self, ImageProcessorConfig, PaddingSide, PromptSample, QwenTokenizer, RgbImage,
+    self, ImageProcessorConfig, PaddingSide, PixelStage, Pixels, PromptSample, QwenTokenizer,
+    RgbImage,
 };
 use sgwam_trainer::qwen3_5::{GridThw, MultimodalBatch, Qwen3_5Model};
 use tch::{Device, Kind, Tensor};
@@ -24,7 +25,7 @@ fn fixture_batch(dir: &Path) -> MultimodalBatch {
     MultimodalBatch {
         input_ids: inputs["input_ids"].shallow_clone(),
         attention_mask: inputs["attention_mask"].shallow_clone(),
-        pixel_values: inputs["pixel_values"].shallow_clone(),
+        pixel_values: Pixels::Patches(inputs["pixel_values"].shallow_clone()),
         image_grid_thw: grid
             .chunks(3)
             .map(|r| [r[0], r[1], r[2]])
@@ -60,7 +61,7 @@ fn image_embeddings_and_positions_match_transformers() {
     let image_embeds = tch::no_grad(|| {
         model
             .visual
-            .forward(&batch.pixel_values, &batch.image_grid_thw)
+            .forward(&patches(&batch), &batch.image_grid_thw)
     });
     let error = relative_error(&image_embeds, &reference["image_embeds"]);
     println!("relative error of the vision tower's merged tokens = {error:.3e}");
@@ -181,12 +182,37 @@ fn rust_preprocessing_and_tokenizer_match_the_hf_processor() {
         "attention_mask differs"
     );
     assert_eq!(ours.image_grid_thw, theirs.image_grid_thw);
-    let max_diff = (&ours.pixel_values - &theirs.pixel_values)
+    let max_diff = (patches(&ours) - patches(&theirs))
         .abs()
         .max()
         .double_value(&[]);
     println!("pixel_values max |diff| = {max_diff:.3e}");
     assert!(max_diff <= 1e-6, "pixel_values differ by {max_diff}");
+    // Asked to patchify where the model runs, a batch that mixes image sizes (this one has a
+    // non-square view) is patchified on the host all the same.
+    let deferred = preprocess::build_batch_with(
+        &samples,
+        &tokenizer,
+        &ImageProcessorConfig::default(),
+        PaddingSide::Right,
+        PixelStage::Device,
+    )
+    .unwrap();
+    assert!(matches!(deferred.pixel_values, Pixels::Patches(_)));
+    assert!(deferred.input_ids.equal(&theirs.input_ids));
+    assert_eq!(deferred.image_grid_thw, theirs.image_grid_thw);
+    let max_diff = (patches(&deferred) - patches(&theirs))
+        .abs()
+        .max()
+        .double_value(&[]);
+    assert!(
+        max_diff <= 1e-6,
+        "deferred pixel_values differ by {max_diff}"
+    );
+}
+
+fn patches(batch: &MultimodalBatch) -> Tensor {
+    batch.pixel_values.patches(Device::Cpu).unwrap()
 }
 
 #[test]

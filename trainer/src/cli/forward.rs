@@ -11,7 +11,7 @@ use clap::{Args, ValueEnum};
 use tch::{Device, Kind, Tensor, nn};
 
 use sgwam_trainer::preprocess::{
-    self, ImageProcessorConfig, PaddingSide, PromptSample, QwenTokenizer, RgbImage,
+    self, ImageProcessorConfig, PaddingSide, Pixels, PromptSample, QwenTokenizer, RgbImage,
 };
 use sgwam_trainer::qwen3_5::{GridThw, MultimodalBatch, Qwen3_5Config, Qwen3_5Model};
 
@@ -100,13 +100,17 @@ pub fn run(args: ForwardArgs) -> anyhow::Result<()> {
         Vec::<f32>::try_from(hidden.flatten(0, -1).narrow(0, 0, 4))?
     );
     if let Some(out) = &args.out {
+        let patches = batch
+            .pixel_values
+            .patches(Device::Cpu)
+            .map_err(anyhow::Error::msg)?;
         let grid = Tensor::from_slice(&batch.image_grid_thw.concat()).view([-1, 3]);
         Tensor::write_safetensors(
             &[
                 ("last_hidden_state", &hidden),
                 ("input_ids", &batch.input_ids),
                 ("attention_mask", &batch.attention_mask),
-                ("pixel_values", &batch.pixel_values),
+                ("pixel_values", &patches),
                 ("image_grid_thw", &grid),
             ],
             out,
@@ -214,7 +218,7 @@ fn read_batch(path: &PathBuf) -> anyhow::Result<MultimodalBatch> {
     Ok(MultimodalBatch {
         input_ids: take("input_ids")?.to_kind(Kind::Int64),
         attention_mask: take("attention_mask")?.to_kind(Kind::Int64),
-        pixel_values: take("pixel_values")?,
+        pixel_values: Pixels::Patches(take("pixel_values")?),
         image_grid_thw,
     })
 }

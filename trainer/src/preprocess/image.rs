@@ -160,29 +160,116 @@ fn preprocess_same_size(
     images: &[&RgbImage],
     config: &ImageProcessorConfig,
 ) -> Result<(Vec<Tensor>, GridThw), String> {
-    let (source_height, source_width) = (images[0].height, images[0].width);
+    let (patches, grid) = patches_of(&stack_images(images), config)?;
+    let per_image = grid[1] * grid[2];
+    Ok((patches.split(per_image, 0), grid))
+}
+
+/// Images of one size as one `[N, 3, H, W]` uint8 tensor.
+pub(crate) fn stack_images(images: &[&RgbImage]) -> Tensor {
+    let stacked: Vec<Tensor> = images.iter().map(|image| image.to_tensor()).collect();
+    Tensor::cat(&stacked, 0)
+}
+
+/// A batch's images on their way to the vision tower.
+#[derive(Debug)]
+pub enum Pixels {
+    /// `[N, C·T_p·p·p]` float patches in merge-window order, as the HF processor emits them.
+    Patches(Tensor),
+    /// The images themselves, `[N, 3, H, W]` uint8 and all of one size, with the settings
+    /// that turn them into patches. [`Pixels::patches`] resizes, normalises and patchifies
+    /// them on the device that reads them, so a GPU is sent the bytes alone: a 128 px view is
+    /// 49 KB, its patches at 256 px with the temporal repeat 1.5 MB.
+    Images {
+        images: Tensor,
+        config: ImageProcessorConfig,
+    },
+}
+
+impl Pixels {
+    /// The `[N, C·T_p·p·p]` float patches on `device`.
+    pub fn patches(&self, device: Device) -> Result<Tensor, String> {
+        match self {
+            Self::Patches(patches) => Ok(patches.to_device(device)),
+            Self::Images { images, config } => Ok(patches_of(&images.to_device(device), config)?.0),
+        }
+    }
+
+    /// The same pixels with `f` applied to the tensor held (a copy to pinned memory, say).
+    pub fn map(self, f: impl FnOnce(Tensor) -> Tensor) -> Self {
+        match self {
+            Self::Patches(patches) => Self::Patches(f(patches)),
+            Self::Images { images, config } => Self::Images {
+                images: f(images),
+                config,
+            },
+        }
+    }
+
+    pub fn shallow_clone(&self) -> Self {
+        match self {
+            Self::Patches(patches) => Self::Patches(patches.shallow_clone()),
+            Self::Images { images, config } => Self::Images {
+                images: images.shallow_clone(),
+                config: config.clone(),
+            },
+        }
+    }
+}
+
+/// `[N, 3, H, W]` uint8 images of one size, on any device, to `[N·h·w, C·T_p·p·p]` float
+/// patches on that device and the images' common grid.
+fn patches_of(pixels: &Tensor, config: &ImageProcessorConfig) -> Result<(Tensor, GridThw), String> {
+    let size = pixels.size();
     let factor = config.patch_size * config.merge_size;
     let (height, width) = smart_resize(
-        source_height,
-        source_width,
+        size[2],
+        size[3],
         factor,
         config.min_pixels,
         config.max_pixels,
     )?;
-    let stacked: Vec<Tensor> = images.iter().map(|image| image.to_tensor()).collect();
-    let mut pixels = Tensor::cat(&stacked, 0);
-    if (height, width) != (source_height, source_width) {
-        // torchvision resizes uint8 with the native antialiased bicubic kernel on CPU; it
-        // treats every image of the batch on its own.
-        pixels = pixels.internal_upsample_bicubic2d_aa([height, width], false, None, None);
+    let resized = resize(pixels, height, width);
+    let device = pixels.device();
+    let mean = Tensor::from_slice(&config.image_mean.map(|m| (m * 255.0) as f32))
+        .view([1, 3, 1, 1])
+        .to_device(device);
+    let std = Tensor::from_slice(&config.image_std.map(|s| (s * 255.0) as f32))
+        .view([1, 3, 1, 1])
+        .to_device(device);
+    Ok(patchify(&((resized - mean) / std), config))
+}
+
+/// Uint8 images resized to `height × width` with the antialiased bicubic kernel, as float
+/// values on the 0..255 scale. The CPU runs torchvision's uint8 kernel; CUDA has no uint8
+/// kernel, so other devices take [`resize_like_uint8`].
+fn resize(pixels: &Tensor, height: i64, width: i64) -> Tensor {
+    let size = pixels.size();
+    if (size[2], size[3]) == (height, width) {
+        pixels.to_kind(Kind::Float)
+    } else if pixels.device() == Device::Cpu {
+        // Every image of the batch is treated on its own.
+        pixels
+            .internal_upsample_bicubic2d_aa([height, width], false, None, None)
+            .to_kind(Kind::Float)
+    } else {
+        resize_like_uint8(pixels, height, width)
     }
-    let mean =
-        Tensor::from_slice(&config.image_mean.map(|m| (m * 255.0) as f32)).view([1, 3, 1, 1]);
-    let std = Tensor::from_slice(&config.image_std.map(|s| (s * 255.0) as f32)).view([1, 3, 1, 1]);
-    let normalized = (pixels.to_kind(Kind::Float) - mean) / std;
-    let (patches, grid) = patchify(&normalized, config);
-    let per_image = grid[1] * grid[2];
-    Ok((patches.split(per_image, 0), grid))
+}
+
+/// The uint8 kernel's result from the float kernel: it resizes the width, then the height,
+/// and rounds to the 0..255 levels after each pass, as the uint8 kernel does. Its integer
+/// weights leave it within one level of this (`float_resize_is_within_a_level_of_uint8`).
+fn resize_like_uint8(pixels: &Tensor, height: i64, width: i64) -> Tensor {
+    let source_height = pixels.size()[2];
+    let to_levels = |t: Tensor| t.round().clamp(0.0, 255.0);
+    let wide = to_levels(pixels.to_kind(Kind::Float).internal_upsample_bicubic2d_aa(
+        [source_height, width],
+        false,
+        None,
+        None,
+    ));
+    to_levels(wide.internal_upsample_bicubic2d_aa([height, width], false, None, None))
 }
 
 /// `[N, C, H, W]` -> `[N·gh·gw, C·T_p·p·p]`, image after image, each image's patches
@@ -203,7 +290,7 @@ fn patchify(images: &Tensor, config: &ImageProcessorConfig) -> (Tensor, GridThw)
         .unsqueeze(6)
         .expand([n, gh / m, gw / m, m, m, channels, tp, p, p], false)
         .reshape([n * gh * gw, channels * tp * p * p]);
-    (patches.to_device(Device::Cpu), [1, gh, gw])
+    (patches, [1, gh, gw])
 }
 
 #[cfg(test)]
@@ -290,5 +377,79 @@ mod tests {
             0.0,
             "distinct images stay distinct"
         );
+    }
+
+    fn striped(height: i64, width: i64, seed: u8) -> RgbImage {
+        // Hard edges and flat runs: what a rendered scene has and what makes bicubic overshoot.
+        RgbImage {
+            height,
+            width,
+            pixels: (0..height * width * 3)
+                .map(|i| {
+                    let (x, y) = ((i / 3) % width, (i / 3) / width);
+                    if (x / 3 + y / 5 + seed as i64) % 2 == 0 {
+                        250
+                    } else {
+                        (i % 7) as u8 * 3
+                    }
+                })
+                .collect(),
+        }
+    }
+
+    /// The path a GPU takes (float kernel, two rounded passes) against the CPU's uint8 kernel.
+    #[test]
+    fn float_resize_is_within_a_level_of_uint8() {
+        let images = [striped(32, 48, 0), striped(32, 48, 1)];
+        let refs: Vec<&RgbImage> = images.iter().collect();
+        let pixels = stack_images(&refs);
+        let exact = resize(&pixels, 64, 96);
+        let emulated = resize_like_uint8(&pixels, 64, 96);
+        let diff = (&exact - &emulated).abs();
+        let max = f64::try_from(diff.max()).unwrap();
+        let differing = f64::try_from(diff.gt(0.0).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
+        println!(
+            "max |diff| {max} levels, {:.4} % of values differ",
+            differing * 100.0
+        );
+        assert!(max <= 1.0, "the float path is {max} levels off");
+        assert!(differing < 0.01, "{differing} of the values differ");
+        // Clamping matters: these edges overshoot below 0 and above 255 before rounding.
+        let unclamped =
+            pixels
+                .to_kind(Kind::Float)
+                .internal_upsample_bicubic2d_aa([64, 96], false, None, None);
+        assert!(f64::try_from(unclamped.max()).unwrap() > 255.5);
+    }
+
+    /// Deferred pixels become the patches the host path makes, and keep their grid.
+    #[test]
+    fn deferred_images_give_the_host_patches() {
+        let config = ImageProcessorConfig {
+            patch_size: 4,
+            temporal_patch_size: 2,
+            merge_size: 2,
+            min_pixels: 64 * 64,
+            max_pixels: 128 * 128,
+            ..Default::default()
+        };
+        let images = [striped(32, 32, 0), striped(32, 32, 1)];
+        let refs: Vec<&RgbImage> = images.iter().collect();
+        let host = preprocess_images(&refs, &config).unwrap();
+        let deferred = Pixels::Images {
+            images: stack_images(&refs),
+            config: config.clone(),
+        }
+        .patches(Device::Cpu)
+        .unwrap();
+        let host = Tensor::cat(
+            &host
+                .iter()
+                .map(|(p, _)| p.shallow_clone())
+                .collect::<Vec<_>>(),
+            0,
+        );
+        assert_eq!(deferred.size(), host.size());
+        assert_eq!(f64::try_from((deferred - host).abs().max()).unwrap(), 0.0);
     }
 }

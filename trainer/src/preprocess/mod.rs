@@ -9,7 +9,7 @@ pub mod tokenizer;
 use tch::{Kind, Tensor};
 
 pub use image::{
-    ImageProcessorConfig, RgbImage, preprocess_image, preprocess_images, smart_resize,
+    ImageProcessorConfig, Pixels, RgbImage, preprocess_image, preprocess_images, smart_resize,
 };
 pub use tokenizer::QwenTokenizer;
 
@@ -41,6 +41,16 @@ pub enum PaddingSide {
     Left,
 }
 
+/// Where a batch's images become patches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PixelStage {
+    /// On the host while the batch is built, as the HF processor does.
+    Host,
+    /// On the device that reads the batch: it carries the images' bytes
+    /// ([`Pixels::Images`]). A batch that mixes image sizes is patchified on the host.
+    Device,
+}
+
 /// Preprocesses a batch of samples into model inputs, padded with the pad token.
 pub fn build_batch(
     samples: &[PromptSample],
@@ -48,10 +58,21 @@ pub fn build_batch(
     image_config: &ImageProcessorConfig,
     padding: PaddingSide,
 ) -> Result<MultimodalBatch, ModelError> {
+    build_batch_with(samples, tokenizer, image_config, padding, PixelStage::Host)
+}
+
+/// [`build_batch`] with the images patchified at `stage`.
+pub fn build_batch_with(
+    samples: &[PromptSample],
+    tokenizer: &QwenTokenizer,
+    image_config: &ImageProcessorConfig,
+    padding: PaddingSide,
+    stage: PixelStage,
+) -> Result<MultimodalBatch, ModelError> {
     let merge_area = image_config.merge_size * image_config.merge_size;
     let images: Vec<&RgbImage> = samples.iter().flat_map(|s| s.images.iter()).collect();
-    let processed = preprocess_images(&images, image_config).map_err(|(image, message)| {
-        // Name the sample the image belongs to.
+    // Name the sample an image belongs to.
+    let image_error = |image: usize, message: String| {
         let mut seen = 0;
         let index = samples
             .iter()
@@ -64,21 +85,79 @@ pub fn build_batch(
             name: format!("sample {index} image"),
             message,
         }
-    })?;
-    let mut processed = processed.into_iter();
-    let mut patches = Vec::with_capacity(images.len());
-    let mut grids: Vec<GridThw> = Vec::with_capacity(images.len());
+    };
+    let one_size = images
+        .windows(2)
+        .all(|pair| (pair[0].height, pair[0].width) == (pair[1].height, pair[1].width));
+    if stage == PixelStage::Device && one_size && !images.is_empty() {
+        let factor = image_config.patch_size * image_config.merge_size;
+        let (height, width) = smart_resize(
+            images[0].height,
+            images[0].width,
+            factor,
+            image_config.min_pixels,
+            image_config.max_pixels,
+        )
+        .map_err(|message| image_error(0, message))?;
+        let grid = [
+            1,
+            height / image_config.patch_size,
+            width / image_config.patch_size,
+        ];
+        let pixels = Pixels::Images {
+            images: image::stack_images(&images),
+            config: image_config.clone(),
+        };
+        return assemble(
+            samples,
+            tokenizer,
+            padding,
+            pixels,
+            vec![grid; images.len()],
+            merge_area,
+        );
+    }
+    let processed = preprocess_images(&images, image_config)
+        .map_err(|(image, message)| image_error(image, message))?;
+    let (patches, grids): (Vec<Tensor>, Vec<GridThw>) = processed.into_iter().unzip();
+    let pixel_values = if patches.is_empty() {
+        let patch_dim = 3
+            * image_config.temporal_patch_size
+            * image_config.patch_size
+            * image_config.patch_size;
+        Tensor::zeros([0, patch_dim], (Kind::Float, tch::Device::Cpu))
+    } else {
+        Tensor::cat(&patches, 0)
+    };
+    assemble(
+        samples,
+        tokenizer,
+        padding,
+        Pixels::Patches(pixel_values),
+        grids,
+        merge_area,
+    )
+}
+
+/// The token sequences of `samples` around their images (`grids`, in order), padded.
+fn assemble(
+    samples: &[PromptSample],
+    tokenizer: &QwenTokenizer,
+    padding: PaddingSide,
+    pixel_values: Pixels,
+    grids: Vec<GridThw>,
+    merge_area: i64,
+) -> Result<MultimodalBatch, ModelError> {
+    let mut image_grids = grids.iter();
     let mut sequences = Vec::with_capacity(samples.len());
     for sample in samples {
         let mut text = String::new();
         for _ in sample.images {
-            let (image_patches, grid) = processed.next().expect("one result an image");
+            let grid = image_grids.next().expect("one grid an image");
             let tokens = grid.iter().product::<i64>() / merge_area;
             text.push_str("<|vision_start|>");
             text.push_str(&"<|image_pad|>".repeat(tokens as usize));
             text.push_str("<|vision_end|>");
-            patches.push(image_patches);
-            grids.push(grid);
         }
         text.push_str(sample.instruction);
         sequences.push(tokenizer.encode(&text)?);
@@ -100,19 +179,65 @@ pub fn build_batch(
         }
     }
     let shape = [samples.len() as i64, longest as i64];
-    let pixel_values = if patches.is_empty() {
-        let patch_dim = 3
-            * image_config.temporal_patch_size
-            * image_config.patch_size
-            * image_config.patch_size;
-        Tensor::zeros([0, patch_dim], (Kind::Float, tch::Device::Cpu))
-    } else {
-        Tensor::cat(&patches, 0)
-    };
     Ok(MultimodalBatch {
         input_ids: Tensor::from_slice(&ids).view(shape),
         attention_mask: Tensor::from_slice(&mask).view(shape),
         pixel_values,
         image_grid_thw: grids,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Views of one size sent as bytes: the same tokens and grids as the host path, and the
+    /// same patches once patchified (here on the CPU).
+    #[test]
+    fn device_stage_batches_match_host_batches() {
+        let image = |seed: u8| RgbImage {
+            height: 48,
+            width: 48,
+            pixels: (0..48 * 48 * 3)
+                .map(|i| (i as u8).wrapping_mul(13).wrapping_add(seed))
+                .collect(),
+        };
+        let first = [image(1), image(2)];
+        let second = [image(3), image(4)];
+        let samples = [
+            PromptSample {
+                images: &first,
+                instruction: "put the cube in the bowl",
+            },
+            PromptSample {
+                images: &second,
+                instruction: "stack",
+            },
+        ];
+        let config = ImageProcessorConfig {
+            min_pixels: 64 * 64,
+            ..Default::default()
+        };
+        let tokenizer = QwenTokenizer::byte_level();
+        let build = |stage| {
+            build_batch_with(&samples, &tokenizer, &config, PaddingSide::Left, stage).unwrap()
+        };
+        let (host, device) = (build(PixelStage::Host), build(PixelStage::Device));
+        assert!(matches!(host.pixel_values, Pixels::Patches(_)));
+        let Pixels::Images { images, .. } = &device.pixel_values else {
+            panic!("one-size views are deferred");
+        };
+        assert_eq!(images.size(), vec![4, 3, 48, 48]);
+        assert_eq!(images.kind(), Kind::Uint8);
+        assert!(host.input_ids.equal(&device.input_ids));
+        assert!(host.attention_mask.equal(&device.attention_mask));
+        assert_eq!(host.image_grid_thw, device.image_grid_thw);
+        assert_eq!(host.image_grid_thw[0], [1, 4, 4]);
+        let patches =
+            |batch: &MultimodalBatch| batch.pixel_values.patches(tch::Device::Cpu).unwrap();
+        assert_eq!(
+            f64::try_from((patches(&host) - patches(&device)).abs().max()).unwrap(),
+            0.0
+        );
+    }
 }

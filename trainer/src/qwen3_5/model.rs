@@ -11,6 +11,7 @@ use super::decoder::TextModel;
 use super::rope_index::rope_positions;
 use super::vision::{GridThw, VisionTower};
 use crate::error::ModelError;
+use crate::preprocess::Pixels;
 use crate::weights::{LoadReport, load_checkpoint};
 
 /// A processed multimodal batch, exactly what the HF processor produces.
@@ -20,8 +21,9 @@ pub struct MultimodalBatch {
     pub input_ids: Tensor,
     /// `[B, T]` int64, 1 for tokens, 0 for padding.
     pub attention_mask: Tensor,
-    /// `[N, C·T_p·p·p]` float patches of all images, in order of appearance.
-    pub pixel_values: Tensor,
+    /// All images, in order of appearance: `[N, C·T_p·p·p]` float patches, or the images'
+    /// bytes patchified on the vision tower's device.
+    pub pixel_values: Pixels,
     /// One `(t, h, w)` per image.
     pub image_grid_thw: Vec<GridThw>,
 }
@@ -107,13 +109,17 @@ impl Qwen3_5Model {
             });
         }
         if !batch.image_grid_thw.is_empty() {
+            let patches =
+                batch
+                    .pixel_values
+                    .patches(device)
+                    .map_err(|message| ModelError::Input {
+                        name: "pixel_values".into(),
+                        message,
+                    })?;
             let image_embeds = self
                 .visual
-                .forward_with(
-                    &batch.pixel_values.to_device(device),
-                    &batch.image_grid_thw,
-                    recompute,
-                )
+                .forward_with(&patches, &batch.image_grid_thw, recompute)
                 .to_kind(embeds.kind());
             embeds =
                 embeds.masked_scatter(&image_mask.unsqueeze(-1).expand_as(&embeds), &image_embeds);

@@ -7,7 +7,7 @@ use tch::{Device, Kind, Tensor};
 use super::policy::TrainingBatch;
 use crate::error::ModelError;
 use crate::preprocess::{
-    self, ImageProcessorConfig, PaddingSide, PromptSample, QwenTokenizer, RgbImage,
+    self, ImageProcessorConfig, PaddingSide, PixelStage, PromptSample, QwenTokenizer, RgbImage,
 };
 use crate::qwen3_5::MultimodalBatch;
 
@@ -41,6 +41,8 @@ pub struct BatchBuilder {
     pub image_config: ImageProcessorConfig,
     pub image_token_id: i64,
     pub teacher_dim: i64,
+    /// Where the views become patches: on the host, or on the training device.
+    pub pixel_stage: PixelStage,
 }
 
 impl BatchBuilder {
@@ -106,11 +108,12 @@ impl BatchBuilder {
                 instruction: &sample.instruction,
             })
             .collect();
-        preprocess::build_batch(
+        preprocess::build_batch_with(
             &prompts,
             &self.tokenizer,
             &self.image_config,
             PaddingSide::Left,
+            self.pixel_stage,
         )
     }
 
@@ -248,7 +251,7 @@ impl TrainingBatch {
         let multimodal = |b: MultimodalBatch| MultimodalBatch {
             input_ids: f(b.input_ids),
             attention_mask: f(b.attention_mask),
-            pixel_values: f(b.pixel_values),
+            pixel_values: b.pixel_values.map(&f),
             image_grid_thw: b.image_grid_thw,
         };
         Self {

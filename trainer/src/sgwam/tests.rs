@@ -32,6 +32,7 @@ fn batch_for(policy: &SgWamPolicy, samples: &[TrainingSample]) -> TrainingBatch 
         image_config: ImageProcessorConfig::default(),
         image_token_id: policy.backbone.image_token_id,
         teacher_dim: policy.config.geometry.teacher_dim,
+        pixel_stage: crate::preprocess::PixelStage::Host,
     };
     builder.build(samples, Device::Cpu).unwrap()
 }

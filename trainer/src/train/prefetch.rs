@@ -288,6 +288,7 @@ mod tests {
             image_config: ImageProcessorConfig::default(),
             image_token_id: crate::preprocess::byte_tokenizer::IMAGE_PAD_ID,
             teacher_dim: 16,
+            pixel_stage: crate::preprocess::PixelStage::Host,
         };
         DataPipeline::new(
             source,

@@ -23,7 +23,7 @@ use super::store_source::StoreSource;
 use crate::baselines::{BaselineBatchBuilder, BaselinePolicy, PolicyKind};
 use crate::checkpoint::{Checkpoint, CheckpointRoot};
 use crate::optim::{AdamW, LrSchedule, ParamGroup, clip_grad_norm};
-use crate::preprocess::{ImageProcessorConfig, QwenTokenizer, smart_resize};
+use crate::preprocess::{ImageProcessorConfig, PixelStage, QwenTokenizer, smart_resize};
 use crate::qwen3_5::Qwen3_5Config;
 use crate::qwen3_5::checkpointing::Recompute;
 use crate::sgwam::batch::{BatchBuilder, TrainingSample};
@@ -538,6 +538,11 @@ fn builder_with(
         image_config: ImageProcessorConfig::default(),
         image_token_id: policy.backbone.image_token_id,
         teacher_dim: config.model.geometry.teacher_dim,
+        pixel_stage: if config.train.preprocess_on_device && policy.vs.device().is_cuda() {
+            PixelStage::Device
+        } else {
+            PixelStage::Host
+        },
     }
 }
 
