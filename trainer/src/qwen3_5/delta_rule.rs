@@ -6,13 +6,33 @@
 //!
 //! [`chunked_gated_delta_rule`] is what the model runs: it processes chunks of 64 tokens with
 //! matrix products (a WY/UT transform solved by a unit-triangular solve) and carries the state
-//! only between chunks. [`recurrent_gated_delta_rule`] is the token-by-token definition above,
+//! only between chunks. A sequence of at most [`SINGLE_CHUNK_MAX`] tokens is one chunk
+//! ([`chunk_size_for`]): the same function, with no state at all. [`recurrent_gated_delta_rule`] is the token-by-token definition above,
 //! kept as the test oracle for the chunked form.
 
 use tch::{Kind, Tensor};
 
 /// Chunk length of the chunked form (transformers and flash-linear-attention use 64).
 pub const CHUNK_SIZE: i64 = 64;
+
+/// The longest sequence, padded to a multiple of [`CHUNK_SIZE`], run as a single chunk.
+pub const SINGLE_CHUNK_MAX: i64 = 256;
+
+/// The chunk length for `seq_len` tokens: the whole sequence padded to a multiple of
+/// [`CHUNK_SIZE`] when that is at most [`SINGLE_CHUNK_MAX`], else [`CHUNK_SIZE`].
+///
+/// In one chunk the state stays zero, so every term that carries it vanishes, among them the
+/// only ones that scale by `exp(c_i)` of the cumulative decay from the start (which underflows
+/// over a long chunk). What is left, `q kᵀ` and the UT system masked by `exp(c_i − c_j) ≤ 1`,
+/// is the 64-token chunk's computation in a few larger products instead of a loop over chunks.
+pub fn chunk_size_for(seq_len: i64) -> i64 {
+    let padded = (seq_len + CHUNK_SIZE - 1) / CHUNK_SIZE * CHUNK_SIZE;
+    if padded <= SINGLE_CHUNK_MAX {
+        padded.max(CHUNK_SIZE)
+    } else {
+        CHUNK_SIZE
+    }
+}
 
 /// Inputs in the layout the layer produces them: `q`, `k` `[B, T, H, d_k]`, `v` `[B, T, H, d_v]`,
 /// `g` (log-decay, ≤ 0) and `beta` `[B, T, H]`.
@@ -81,6 +101,16 @@ pub fn chunked_gated_delta_rule(inputs: &DeltaRuleInputs, chunk_size: i64) -> Te
     let decayed_k_beta = &k_beta * cum_decay.exp().unsqueeze(-1);
     // (I + strictly_lower(A))⁻¹ applied to the right-hand sides; the solve ignores A's diagonal.
     let new_values = ut_system.linalg_solve_triangular(&v_beta, false, true, true);
+    if n_chunks == 1 {
+        // The state is zero throughout: the output is the intra-chunk term alone.
+        return intra_chunk
+            .matmul(&new_values)
+            .squeeze_dim(2)
+            .narrow(2, 0, seq_len)
+            .transpose(1, 2)
+            .contiguous()
+            .to_kind(output_kind);
+    }
     let k_cum_decay = ut_system.linalg_solve_triangular(&decayed_k_beta, false, true, true);
 
     let query = &query * cum_decay.exp().unsqueeze(-1);
@@ -163,6 +193,10 @@ mod tests {
             (64, 64),
             (70, 64),
             (130, 64),
+            // One chunk of a whole sequence, as chunk_size_for picks up to 256 tokens.
+            (13, 16),
+            (200, 256),
+            (256, 256),
         ] {
             let [query, key, value, g, beta] = random_inputs(seq_len, seq_len);
             let inputs = DeltaRuleInputs {
@@ -182,7 +216,7 @@ mod tests {
             );
             worst = worst.max(diff as f64);
         }
-        eprintln!("chunked vs recurrent gated delta rule: max |diff| {worst:.3e} over 7 lengths");
+        eprintln!("chunked vs recurrent gated delta rule: max |diff| {worst:.3e} over 10 lengths");
     }
 
     #[test]
@@ -222,5 +256,50 @@ mod tests {
             .sum(Kind::Float)
             .backward();
         assert!(query.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0);
+    }
+
+    #[test]
+    fn short_sequences_are_one_chunk() {
+        assert_eq!(chunk_size_for(1), 64);
+        assert_eq!(chunk_size_for(64), 64);
+        assert_eq!(chunk_size_for(65), 128);
+        assert_eq!(chunk_size_for(256), 256);
+        assert_eq!(chunk_size_for(257), CHUNK_SIZE);
+    }
+
+    /// One chunk and chunks of 64 are the same function, gradients included.
+    #[test]
+    fn one_chunk_matches_chunks_of_64_with_gradients() {
+        let run = |chunk: i64| {
+            let [query, key, value, g, beta] = random_inputs(150, 3);
+            let leaves = [query, key, value, g, beta].map(|t| t.set_requires_grad(true));
+            let inputs = DeltaRuleInputs {
+                query: &leaves[0],
+                key: &leaves[1],
+                value: &leaves[2],
+                g: &leaves[3],
+                beta: &leaves[4],
+            };
+            let out = chunked_gated_delta_rule(&inputs, chunk);
+            (out.shallow_clone() * out.detach().sin())
+                .sum(Kind::Float)
+                .backward();
+            let grads: Vec<Tensor> = leaves.iter().map(Tensor::grad).collect();
+            (out.detach(), grads)
+        };
+        let (one, one_grads) = run(chunk_size_for(150));
+        let (many, many_grads) = run(CHUNK_SIZE);
+        assert!(max_abs_diff(&one, &many) < 1e-5);
+        for (name, (a, b)) in ["q", "k", "v", "g", "beta"]
+            .iter()
+            .zip(one_grads.iter().zip(&many_grads))
+        {
+            let diff = max_abs_diff(a, b);
+            let scale = b.abs().max().double_value(&[]);
+            assert!(
+                diff <= 1e-4 * scale.max(1.0),
+                "d{name}: max |diff| {diff} (scale {scale})"
+            );
+        }
     }
 }
