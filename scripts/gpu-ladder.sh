@@ -19,6 +19,9 @@
 # `data.teacher_cache` (sgwam_small needs one). SIDE_BY_SIDE=1 trains and evaluates the
 # rungs concurrently on the one card; a RUNGS entry RUNG:STEPS fixes that rung's steps
 # (with SIDE_BY_SIDE every rung needs them, from its entry or STEPS: no calibration).
+# RESUME=1 trains each rung in runs/ladder/RUNG and continues from its latest checkpoint
+# there, so a later call on the same machine (or one handed the run folder) goes on from
+# where TRAIN_LIMIT_S stopped an earlier one; NO_EVAL=1 stops after training.
 set -uo pipefail
 bin=$(cd "${1:?usage: BIN_DIR LIMIT_S}" && pwd)
 limit=${2:?time limit in seconds}
@@ -62,6 +65,8 @@ run_rung() {
   local rung=${entry%%:*} steps=${STEPS:-}
   [ "$entry" != "$rung" ] && steps=${entry#*:}
   local run="$work/$rung-$(date +%s)" checkpoint
+  local -a resume=()
+  if [ "${RESUME:-0}" = 1 ]; then run="$work/$rung"; resume=(--resume); fi
   local cal="$run-calibration" start per_step left share
   start=$(date +%s)
   local -a sets=("${sets[@]}")
@@ -81,17 +86,20 @@ run_rung() {
   fi
   # TRAIN_LIMIT_S stops a rung's training after that long; its last checkpoint is evaluated.
   timeout "${TRAIN_LIMIT_S:-0}" "$bin/sgwam-trainer" train --config "examples/ladder/$rung.yaml" \
-    --out "$run" --steps "$steps" "${sets[@]}" --device "$device" >"$run.txt" 2>&1 \
+    --out "$run" --steps "$steps" "${resume[@]}" "${sets[@]}" --device "$device" >>"$run.txt" 2>&1 \
     || log "$rung training stopped (exit $?)"
   checkpoint=$(last_checkpoint "$run")
   log "$rung trained: $checkpoint"
   pack
   # PACK_WEIGHTS=1 also packs the last checkpoint with its weights and the store's manifest
-  # (its action statistics), enough to evaluate it elsewhere.
+  # (its action statistics), enough to evaluate it or resume from it elsewhere, in parts of
+  # 15 MiB (cat weights-RUNG.tar.gz.part-* | tar -xz).
   if [ "${PACK_WEIGHTS:-0}" = 1 ] && [ -n "$checkpoint" ] && [ -n "${PACK_TO:-}" ]; then
-    tar -czf "$PACK_TO/weights-$rung.tar.gz" "$checkpoint" "$run/config.yaml" "$work/store/manifest.json"
+    rm -f "$PACK_TO/weights-$rung.tar.gz.part-"*
+    tar -cz "$checkpoint" "$run/config.yaml" "$work/store/manifest.json" \
+      | split -b 15M - "$PACK_TO/weights-$rung.tar.gz.part-"
   fi
-  [ -n "$checkpoint" ] || return 0
+  [ -n "$checkpoint" ] && [ "${NO_EVAL:-0}" != 1 ] || return 0
   # One evaluator a suite, side by side: the simulator runs on the CPU.
   for suite in spatial object goal long; do
     "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --suite "$suite" \
@@ -116,4 +124,4 @@ else
 fi
 pack
 log "done"
-cat "$work"/*-eval-*.txt 2>/dev/null
+cat "$work"/*-eval-*.txt 2>/dev/null || true

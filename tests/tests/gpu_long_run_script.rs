@@ -155,3 +155,91 @@ fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_
     assert!(packed.metadata().unwrap().len() > 0, "{}", packed.display());
     let _ = std::fs::remove_dir_all(&scratch);
 }
+
+/// A rung trained over two calls, as a training longer than one machine call is: the first
+/// trains two steps and packs the checkpoint in parts, the second continues in the same run
+/// folder to four steps and evaluates.
+#[test]
+fn the_ladder_script_resumes_a_rung_in_a_later_call() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let scratch = std::env::temp_dir().join(format!("sgwam-ladder-resume-{}", std::process::id()));
+    let pack_to = scratch.join("out");
+    std::fs::create_dir_all(&pack_to).unwrap();
+    std::os::unix::fs::symlink(root.join("examples"), scratch.join("examples")).unwrap();
+    let bin = binary("sgwam-trainer").parent().unwrap().to_path_buf();
+    let call = |rungs: &str, extra: &[(&str, &str)]| {
+        let status = Command::new(root.join("scripts/gpu-ladder.sh"))
+            .args([bin.to_str().unwrap(), "600"])
+            .current_dir(&scratch)
+            .envs([
+                ("DEVICE", "cpu"),
+                ("RUNGS", rungs),
+                ("RESUME", "1"),
+                ("EPISODES", "4"),
+                ("SYNTH_THREADS", "2"),
+                ("DATA_THREADS", "1"),
+                ("SETS", "optim.warmup_steps=1 train.batch_size=4"),
+                ("EVAL_EPISODES", "1"),
+                ("EVAL_TASKS", "1"),
+                ("EVAL_MAX_STEPS", "5"),
+                ("PACK_TO", pack_to.to_str().unwrap()),
+            ])
+            .envs(extra.iter().copied())
+            .status()
+            .expect("running scripts/gpu-ladder.sh");
+        assert!(
+            status.success(),
+            "the script failed; see {}",
+            scratch.display()
+        );
+    };
+    let run = scratch.join("runs/ladder/state_mlp");
+
+    call("state_mlp:2", &[("NO_EVAL", "1"), ("PACK_WEIGHTS", "1")]);
+    assert!(run.join("checkpoints/step-00000002").is_dir());
+    assert!(
+        !scratch.join("runs/ladder/state_mlp-eval-spatial").exists(),
+        "NO_EVAL skips evaluation"
+    );
+    let mut parts: Vec<_> = std::fs::read_dir(&pack_to)
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .filter(|path| {
+            path.to_str()
+                .unwrap()
+                .contains("weights-state_mlp.tar.gz.part-")
+        })
+        .collect();
+    parts.sort();
+    assert!(!parts.is_empty(), "the checkpoint is packed in parts");
+    let joined = parts
+        .iter()
+        .flat_map(|part| std::fs::read(part).unwrap())
+        .collect::<Vec<u8>>();
+    let listing = Command::new("tar")
+        .args(["-tz"])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .and_then(|mut tar| {
+            use std::io::Write;
+            tar.stdin.take().unwrap().write_all(&joined)?;
+            tar.wait_with_output()
+        })
+        .unwrap();
+    let listing = String::from_utf8(listing.stdout).unwrap();
+    assert!(
+        listing.contains("state_mlp/checkpoints/step-00000002/"),
+        "the parts hold the checkpoint: {listing}"
+    );
+
+    call("state_mlp:4", &[]);
+    let log = std::fs::read_to_string(scratch.join("runs/ladder/state_mlp.txt")).unwrap();
+    assert!(log.contains("(step 2)"), "the second call resumes: {log}");
+    assert!(run.join("checkpoints/step-00000004").is_dir());
+    let eval = std::fs::read_to_string(run.with_file_name("state_mlp-eval-goal").join("eval.json"))
+        .unwrap();
+    let eval: serde_json::Value = serde_json::from_str(&eval).unwrap();
+    assert_eq!(eval["step"], 4);
+    let _ = std::fs::remove_dir_all(&scratch);
+}

@@ -38,6 +38,10 @@ pub struct BenchArgs {
     /// generated 224x224 two-view demonstrations with stand-in teacher features.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Override any config value by its dotted path (repeatable; values are YAML), as
+    /// `sgwam-trainer train --set`.
+    #[arg(long = "set", value_name = "PATH=VALUE", value_parser = super::train::parse_override)]
+    overrides: Vec<(String, String)>,
     /// Per-GPU batch sizes to measure.
     #[arg(long, value_delimiter = ',', default_value = "12,16")]
     batch: Vec<usize>,
@@ -81,8 +85,8 @@ fn full_size_config() -> TrainConfig {
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
     let mut config = match &args.config {
-        Some(path) => TrainConfig::from_file(path)?,
-        None => full_size_config(),
+        Some(path) => TrainConfig::from_file_with_overrides(path, &args.overrides)?,
+        None => full_size_config().with_overrides(&args.overrides)?,
     };
     config.train.precision = match args.precision.as_deref() {
         Some("bf16") => Precision::Bf16,

@@ -54,7 +54,7 @@ pub struct TrainArgs {
 }
 
 /// `PATH=VALUE` of `--set`.
-fn parse_override(text: &str) -> Result<(String, String), String> {
+pub(super) fn parse_override(text: &str) -> Result<(String, String), String> {
     match text.split_once('=') {
         Some((path, value)) if !path.is_empty() => Ok((path.to_string(), value.to_string())),
         _ => Err(format!(
