@@ -97,7 +97,7 @@ pub struct LoopConfig {
     /// Either way the batches, their order and the resume cursor are the same.
     pub prefetch_batches: usize,
     /// On a GPU, send the views' bytes and resize, normalise and patchify them there (the
-    /// same patches within one level of rounding); false patchifies on the host, as the CPU
+    /// same patches within two levels of 255 on under 1 % of values); false patchifies on the host, as the CPU
     /// always does.
     pub preprocess_on_device: bool,
     /// Which activations the online forward keeps for the backward pass.

@@ -259,7 +259,7 @@ fn resize(pixels: &Tensor, height: i64, width: i64) -> Tensor {
 
 /// The uint8 kernel's result from the float kernel: it resizes the width, then the height,
 /// and rounds to the 0..255 levels after each pass, as the uint8 kernel does. Its integer
-/// weights leave it within one level of this (`float_resize_is_within_a_level_of_uint8`).
+/// weights leave it within two levels of this (`float_resize_is_within_two_levels_of_uint8`).
 fn resize_like_uint8(pixels: &Tensor, height: i64, width: i64) -> Tensor {
     let source_height = pixels.size()[2];
     let to_levels = |t: Tensor| t.round().clamp(0.0, 255.0);
@@ -399,8 +399,16 @@ mod tests {
 
     /// The path a GPU takes (float kernel, two rounded passes) against the CPU's uint8 kernel.
     #[test]
-    fn float_resize_is_within_a_level_of_uint8() {
-        let images = [striped(32, 48, 0), striped(32, 48, 1)];
+    fn float_resize_is_within_two_levels_of_uint8() {
+        // Rendered-like edges and pure noise, the worst case for rounding.
+        let noise = RgbImage {
+            height: 32,
+            width: 48,
+            pixels: (0..32 * 48 * 3u32)
+                .map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8)
+                .collect(),
+        };
+        let images = [striped(32, 48, 0), striped(32, 48, 1), noise];
         let refs: Vec<&RgbImage> = images.iter().collect();
         let pixels = stack_images(&refs);
         let exact = resize(&pixels, 64, 96);
@@ -412,7 +420,7 @@ mod tests {
             "max |diff| {max} levels, {:.4} % of values differ",
             differing * 100.0
         );
-        assert!(max <= 1.0, "the float path is {max} levels off");
+        assert!(max <= 2.0, "the float path is {max} levels off");
         assert!(differing < 0.01, "{differing} of the values differ");
         // Clamping matters: these edges overshoot below 0 and above 255 before rounding.
         let unclamped =
