@@ -216,6 +216,34 @@ fn a_damaged_record_fails_the_read_and_validate_names_the_shard() {
     );
 }
 
+/// Serving a policy needs its training store's statistics, not its frames: the manifest
+/// reads on its own, still checked, where the shards are gone.
+#[test]
+fn the_manifest_reads_without_the_shards() {
+    let path = temp_path("manifest-only");
+    let url = path.to_str().unwrap();
+    let written = write_marked_store(url, &[4, 2], ImageSize::square(8), 1 << 20);
+    std::fs::remove_dir_all(path.join("shards")).unwrap();
+    assert!(
+        StoreReader::open(url).is_err(),
+        "opening the store reads every shard"
+    );
+    let manifest = StoreReader::read_manifest(url).unwrap();
+    assert_eq!(manifest.action_stats.count, written.action_stats.count);
+    assert_eq!(manifest.action_stats.max, written.action_stats.max);
+    let manifest_file = path.join("manifest.json");
+    let text = std::fs::read_to_string(&manifest_file).unwrap();
+    std::fs::write(
+        &manifest_file,
+        text.replace("\"fps\": 20.0", "\"fps\": 10.0"),
+    )
+    .unwrap();
+    let err = StoreReader::read_manifest(url).unwrap_err();
+    assert!(err.to_string().contains("content_hash"), "{err}");
+    let err = StoreReader::read_manifest(path.join("missing").to_str().unwrap()).unwrap_err();
+    assert!(matches!(err, DatasetError::NotFound { .. }), "{err}");
+}
+
 #[test]
 fn a_truncated_shard_or_a_tampered_manifest_is_an_error_not_a_panic() {
     let path = temp_path("truncated");

@@ -467,10 +467,9 @@ fn store_normalizer(
     mode: sgwam_dataset::Normalization,
     with_state: bool,
 ) -> anyhow::Result<Normalizer> {
-    let reader = StoreReader::open(url).map_err(|err| {
-        anyhow::anyhow!("opening the store {url} for its action statistics: {err}")
+    let manifest = StoreReader::read_manifest(url).map_err(|err| {
+        anyhow::anyhow!("reading the store {url} for its action statistics: {err}")
     })?;
-    let manifest = reader.manifest();
     Ok(Normalizer::new(
         mode,
         &manifest.action_stats,

@@ -37,16 +37,20 @@ pub struct FrameRecord {
     pub state: Vec<f32>,
 }
 
+fn read_manifest_at(location: &StoreLocation, url: &str) -> Result<Manifest> {
+    let bytes = location
+        .get(MANIFEST_FILE)?
+        .ok_or_else(|| DatasetError::NotFound {
+            url: url.to_owned(),
+        })?;
+    Manifest::from_json(url, &bytes)
+}
+
 impl StoreReader {
     /// Opens the store at `url`: local path, `file://` or (with features) a cloud URL.
     pub fn open(url: &str) -> Result<StoreReader> {
         let location = StoreLocation::open(url, false)?;
-        let bytes = location
-            .get(MANIFEST_FILE)?
-            .ok_or_else(|| DatasetError::NotFound {
-                url: url.to_owned(),
-            })?;
-        let manifest = Manifest::from_json(url, &bytes)?;
+        let manifest = read_manifest_at(&location, url)?;
         let mut episodes: Vec<EpisodeData> = manifest
             .episodes
             .iter()
@@ -86,6 +90,12 @@ impl StoreReader {
             manifest,
             episodes,
         })
+    }
+
+    /// The manifest of the store at `url` alone, without its shards: what serving a policy
+    /// needs of its training store (the action and state statistics).
+    pub fn read_manifest(url: &str) -> Result<Manifest> {
+        read_manifest_at(&StoreLocation::open(url, false)?, url)
     }
 
     /// The manifest.
