@@ -6,12 +6,13 @@
 #           sizes the run to the measured rate and both calls' time, and trains until this
 #           call's time is up, packing the checkpoint (weights-sgwam_small.tar.gz.part-*);
 #   second  trains on to the same step count, in the same run folder or, on a fresh machine,
-#           from the packed checkpoint in CARRIED (default .device/carried), then evaluates
-#           every suite (100 episodes each).
+#           from the packed checkpoint in CARRIED (default .device/carried), packs the final
+#           checkpoint, then evaluates every suite (100 episodes each), packing each suite's
+#           result as it ends.
 #
 #   scripts/gpu-ladder-sgwam.sh first|second BIN_DIR OUT_DIR [LIMIT_S]
 #
-# LIMIT_S (570) is the call's time; EVAL_RESERVE_S (170) is kept for the evaluation of the
+# LIMIT_S (570) is the call's time; EVAL_RESERVE_S (400) is kept for the evaluation of the
 # second call, and SECOND_TRAIN_S (unset: LIMIT_S - EVAL_RESERVE_S - 30) is the training the
 # first call plans for the second. DEVICE, EPISODES and EXTRA_SETS (more `PATH=VALUE`) reach
 # scripts/gpu-ladder.sh, for a run at toy scale on a CPU.
@@ -24,7 +25,8 @@ t0=$(date +%s)
 elapsed() { echo $(($(date +%s) - t0)); }
 work=runs/ladder
 run=$work/sgwam_small
-reserve=${EVAL_RESERVE_S:-170}
+# Four suites side by side on an H100 took longer than 340 s for the small SG-WAM.
+reserve=${EVAL_RESERVE_S:-400}
 second_train=${SECOND_TRAIN_S:-$((limit - reserve - 30))}
 mkdir -p "$work" "$out"
 export PACK_TO=$out PACK_NAME=ladder-$stage RESUME=1 DATA_THREADS=${DATA_THREADS:-8}
@@ -58,7 +60,7 @@ second)
   [ -n "$steps" ] || { log "no run to continue in $run"; exit 1; }
   # A fresh machine writes the store again before training.
   [ -f "$work/store/manifest.json" ] || RUNGS="" scripts/gpu-ladder.sh "$bin" "$limit" >/dev/null
-  TRAIN_LIMIT_S=$((limit - reserve - $(elapsed))) RUNGS="sgwam_small:$steps" \
+  TRAIN_LIMIT_S=$((limit - reserve - $(elapsed))) PACK_WEIGHTS=1 RUNGS="sgwam_small:$steps" \
     scripts/gpu-ladder.sh "$bin" "$limit"
   ;;
 *) echo "stage must be first or second, not $stage" >&2; exit 2 ;;

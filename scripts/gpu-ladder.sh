@@ -100,12 +100,13 @@ run_rung() {
       | split -b 15M - "$PACK_TO/weights-$rung.tar.gz.part-"
   fi
   [ -n "$checkpoint" ] && [ "${NO_EVAL:-0}" != 1 ] || return 0
-  # One evaluator a suite, side by side: the simulator runs on the CPU.
+  # One evaluator a suite, side by side (the simulator runs on the CPU), each packed as it
+  # ends, so a call cut short keeps the suites that finished.
   for suite in spatial object goal long; do
-    "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --suite "$suite" \
+    if "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --suite "$suite" \
       --episodes-per-task "${EVAL_EPISODES:-10}" --tasks-per-suite "${EVAL_TASKS:-10}" \
       --max-steps "${EVAL_MAX_STEPS:-400}" --out "$run-eval-$suite" \
-      >"$run-eval-$suite.txt" 2>&1 || log "$rung $suite evaluation failed" &
+      >"$run-eval-$suite.txt" 2>&1; then pack; else log "$rung $suite evaluation failed"; fi &
   done
   wait
   log "$rung evaluated"
