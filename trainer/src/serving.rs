@@ -20,7 +20,7 @@ use tch::{Device, Kind};
 use crate::baselines::{BaselineBatchBuilder, BaselinePolicy};
 use crate::checkpoint::{Checkpoint, LocalCopy, open_checkpoint};
 use crate::preprocess::{
-    self, ImageProcessorConfig, PaddingSide, PromptSample, QwenTokenizer, RgbImage,
+    self, ImageProcessorConfig, PaddingSide, PixelStage, PromptSample, QwenTokenizer, RgbImage,
 };
 use crate::sgwam::policy::{DEPLOYED_BACKBONE_CONFIG, DEPLOYED_CONFIG, DEPLOYED_WEIGHTS};
 use crate::sgwam::{SgWamConfig, SgWamPolicy};
@@ -375,11 +375,13 @@ impl ServedPolicy {
                 instruction: &input.instruction,
             })
             .collect();
-        let batch = preprocess::build_batch(
+        // On a GPU the views are patchified there, as training on a GPU does.
+        let batch = preprocess::build_batch_with(
             &prompts,
             &self.tokenizer,
             &self.image_config,
             PaddingSide::Left,
+            PixelStage::for_device(policy.vs.device(), true),
         )?;
         Ok(policy.predict_actions(&batch)?)
     }

@@ -116,6 +116,22 @@ pub fn smart_resize(
     Ok((h_bar as i64, w_bar as i64))
 }
 
+/// The size the processor resizes a `height × width` image to ([`smart_resize`] with the
+/// config's factor and area bounds).
+pub fn processed_size(
+    height: i64,
+    width: i64,
+    config: &ImageProcessorConfig,
+) -> Result<(i64, i64), String> {
+    smart_resize(
+        height,
+        width,
+        config.patch_size * config.merge_size,
+        config.min_pixels,
+        config.max_pixels,
+    )
+}
+
 /// Resizes, normalises and patchifies one still image. Returns `[h·w, C·T_p·p·p]` float
 /// patches in merge-window order and the image's grid `(1, h, w)` in patches.
 pub fn preprocess_image(
@@ -221,14 +237,7 @@ impl Pixels {
 /// patches on that device and the images' common grid.
 fn patches_of(pixels: &Tensor, config: &ImageProcessorConfig) -> Result<(Tensor, GridThw), String> {
     let size = pixels.size();
-    let factor = config.patch_size * config.merge_size;
-    let (height, width) = smart_resize(
-        size[2],
-        size[3],
-        factor,
-        config.min_pixels,
-        config.max_pixels,
-    )?;
+    let (height, width) = processed_size(size[2], size[3], config)?;
     let resized = resize(pixels, height, width);
     let device = pixels.device();
     let mean = Tensor::from_slice(&config.image_mean.map(|m| (m * 255.0) as f32))

@@ -51,6 +51,17 @@ pub enum PixelStage {
     Device,
 }
 
+impl PixelStage {
+    /// [`PixelStage::Device`] on a GPU when `on_device` allows it, else the host.
+    pub fn for_device(device: tch::Device, on_device: bool) -> Self {
+        if on_device && device.is_cuda() {
+            Self::Device
+        } else {
+            Self::Host
+        }
+    }
+}
+
 /// Preprocesses a batch of samples into model inputs, padded with the pad token.
 pub fn build_batch(
     samples: &[PromptSample],
@@ -90,15 +101,9 @@ pub fn build_batch_with(
         .windows(2)
         .all(|pair| (pair[0].height, pair[0].width) == (pair[1].height, pair[1].width));
     if stage == PixelStage::Device && one_size && !images.is_empty() {
-        let factor = image_config.patch_size * image_config.merge_size;
-        let (height, width) = smart_resize(
-            images[0].height,
-            images[0].width,
-            factor,
-            image_config.min_pixels,
-            image_config.max_pixels,
-        )
-        .map_err(|message| image_error(0, message))?;
+        let (height, width) =
+            image::processed_size(images[0].height, images[0].width, image_config)
+                .map_err(|message| image_error(0, message))?;
         let grid = [
             1,
             height / image_config.patch_size,

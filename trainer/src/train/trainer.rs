@@ -538,11 +538,7 @@ fn builder_with(
         image_config: ImageProcessorConfig::default(),
         image_token_id: policy.backbone.image_token_id,
         teacher_dim: config.model.geometry.teacher_dim,
-        pixel_stage: if config.train.preprocess_on_device && policy.vs.device().is_cuda() {
-            PixelStage::Device
-        } else {
-            PixelStage::Host
-        },
+        pixel_stage: PixelStage::for_device(policy.vs.device(), config.train.preprocess_on_device),
     }
 }
 
