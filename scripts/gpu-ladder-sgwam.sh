@@ -6,7 +6,7 @@
 #           sizes the run to the measured rate and both calls' time, and trains until this
 #           call's time is up, packing the checkpoint (weights-sgwam_small.tar.gz.part-*);
 #   second  trains on to the same step count, in the same run folder or, on a fresh machine,
-#           from the packed checkpoint in CARRIED (default .device/carried), packs the final
+#           from the packed checkpoint in CARRIED (default runs/carried), packs the final
 #           checkpoint, then evaluates every suite (100 episodes each), packing each suite's
 #           result as it ends.
 #
@@ -50,7 +50,7 @@ first)
     scripts/gpu-ladder.sh "$bin" "$limit"
   ;;
 second)
-  carried=${CARRIED:-.device/carried}
+  carried=${CARRIED:-runs/carried}
   if [ ! -d "$run/checkpoints" ] && ls "$carried"/weights-sgwam_small.tar.gz.part-* >/dev/null 2>&1; then
     # Without the store's manifest: the store itself is written again below.
     cat "$carried"/weights-sgwam_small.tar.gz.part-* | tar -xz --exclude='*/store/manifest.json'

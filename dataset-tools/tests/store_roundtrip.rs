@@ -216,6 +216,19 @@ fn a_damaged_record_fails_the_read_and_validate_names_the_shard() {
     );
 }
 
+/// Changes the store's fps in its manifest behind the content hash's back; returns the
+/// manifest's path and its text as written.
+fn tamper_with_the_manifest(store: &std::path::Path) -> (std::path::PathBuf, String) {
+    let manifest_file = store.join("manifest.json");
+    let text = std::fs::read_to_string(&manifest_file).unwrap();
+    std::fs::write(
+        &manifest_file,
+        text.replace("\"fps\": 20.0", "\"fps\": 10.0"),
+    )
+    .unwrap();
+    (manifest_file, text)
+}
+
 /// Serving a policy needs its training store's statistics, not its frames: the manifest
 /// reads on its own, still checked, where the shards are gone.
 #[test]
@@ -231,13 +244,7 @@ fn the_manifest_reads_without_the_shards() {
     let manifest = StoreReader::read_manifest(url).unwrap();
     assert_eq!(manifest.action_stats.count, written.action_stats.count);
     assert_eq!(manifest.action_stats.max, written.action_stats.max);
-    let manifest_file = path.join("manifest.json");
-    let text = std::fs::read_to_string(&manifest_file).unwrap();
-    std::fs::write(
-        &manifest_file,
-        text.replace("\"fps\": 20.0", "\"fps\": 10.0"),
-    )
-    .unwrap();
+    tamper_with_the_manifest(&path);
     let err = StoreReader::read_manifest(url).unwrap_err();
     assert!(err.to_string().contains("content_hash"), "{err}");
     let err = StoreReader::read_manifest(path.join("missing").to_str().unwrap()).unwrap_err();
@@ -257,13 +264,7 @@ fn a_truncated_shard_or_a_tampered_manifest_is_an_error_not_a_panic() {
     let report = validate_store(url, false, |_, _, _| {}).unwrap();
     assert_eq!(report.problems[0].shard, manifest.shards[0].path);
 
-    let manifest_file = path.join("manifest.json");
-    let text = std::fs::read_to_string(&manifest_file).unwrap();
-    std::fs::write(
-        &manifest_file,
-        text.replace("\"fps\": 20.0", "\"fps\": 10.0"),
-    )
-    .unwrap();
+    let (manifest_file, text) = tamper_with_the_manifest(&path);
     let err = StoreReader::open(url).unwrap_err();
     assert!(err.to_string().contains("content_hash"), "{err}");
     std::fs::write(

@@ -89,15 +89,40 @@ fn the_long_run_script_trains_probes_evaluates_and_packs() {
     std::fs::remove_dir_all(&scratch).ok();
 }
 
+/// A scratch checkout for `scripts/gpu-ladder.sh`: it runs from a checkout's root, where the
+/// rungs' configs are examples/ladder/, and packs into `pack_to`.
+struct Ladder {
+    root: &'static Path,
+    scratch: std::path::PathBuf,
+    pack_to: std::path::PathBuf,
+    bin: std::path::PathBuf,
+}
+
+impl Ladder {
+    fn new(name: &str) -> Self {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+        let scratch = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+        let pack_to = scratch.join("out");
+        std::fs::create_dir_all(&pack_to).unwrap();
+        std::os::unix::fs::symlink(root.join("examples"), scratch.join("examples")).unwrap();
+        let bin = binary("sgwam-trainer").parent().unwrap().to_path_buf();
+        Self {
+            root,
+            scratch,
+            pack_to,
+            bin,
+        }
+    }
+}
+
 #[test]
 fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_suite_and_packs() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    let scratch = std::env::temp_dir().join(format!("sgwam-ladder-{}", std::process::id()));
-    let pack_to = scratch.join("out");
-    std::fs::create_dir_all(&pack_to).unwrap();
-    // The script runs from a checkout's root: the rungs' configs are examples/ladder/.
-    std::os::unix::fs::symlink(root.join("examples"), scratch.join("examples")).unwrap();
-    let bin = binary("sgwam-trainer").parent().unwrap().to_path_buf();
+    let Ladder {
+        root,
+        scratch,
+        pack_to,
+        bin,
+    } = Ladder::new("sgwam-ladder");
     let status = Command::new(root.join("scripts/gpu-ladder.sh"))
         .args([bin.to_str().unwrap(), "600"])
         .current_dir(&scratch)
@@ -161,12 +186,12 @@ fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_
 /// folder to four steps and evaluates.
 #[test]
 fn the_ladder_script_resumes_a_rung_in_a_later_call() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    let scratch = std::env::temp_dir().join(format!("sgwam-ladder-resume-{}", std::process::id()));
-    let pack_to = scratch.join("out");
-    std::fs::create_dir_all(&pack_to).unwrap();
-    std::os::unix::fs::symlink(root.join("examples"), scratch.join("examples")).unwrap();
-    let bin = binary("sgwam-trainer").parent().unwrap().to_path_buf();
+    let Ladder {
+        root,
+        scratch,
+        pack_to,
+        bin,
+    } = Ladder::new("sgwam-ladder-resume");
     let call = |rungs: &str, extra: &[(&str, &str)]| {
         let status = Command::new(root.join("scripts/gpu-ladder.sh"))
             .args([bin.to_str().unwrap(), "600"])
