@@ -12,6 +12,8 @@ scripts/setup.sh
 # The dashboard's browser test drives Debian's chromium (installed only when missing).
 scripts/install-chromium.sh
 cargo fmt --all -- --check
+# Lints are errors: every crate and target, the tests included.
+cargo clippy --workspace --all-targets -- -D warnings
 # deploy/: every kustomize overlay rendered and schema-validated, the Dockerfiles linted.
 scripts/check-deploy.sh
 # The cluster tests spawn the real binaries: build them all first.

@@ -396,8 +396,7 @@ pub fn image_entrypoint(image: &str) -> anyhow::Result<Vec<String>> {
         .with_context(|| format!("image {image}: reading {}", path.display()))?;
     let line = text
         .lines()
-        .filter(|line| line.trim_start().starts_with("ENTRYPOINT"))
-        .next_back()
+        .rfind(|line| line.trim_start().starts_with("ENTRYPOINT"))
         .with_context(|| format!("{} has no ENTRYPOINT", path.display()))?;
     let json = line.trim_start().trim_start_matches("ENTRYPOINT").trim();
     serde_json::from_str(json)

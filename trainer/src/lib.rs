@@ -25,6 +25,10 @@
 //!   counters), compiled from `csrc/aten_ext.cpp`.
 //! - [`error`]: [`ModelError`], which names the file, key or tensor at fault.
 
+// `a += b` on a tch tensor is the in-place `add_`, which autograd may forbid or which would
+// change a tensor another holds; `a = a + b` is the out-of-place sum this crate means.
+#![allow(clippy::assign_op_pattern)]
+
 pub mod aten_ext;
 pub mod baselines;
 pub mod checkpoint;

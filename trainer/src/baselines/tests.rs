@@ -35,7 +35,7 @@ fn sample(seed: u64, state_dim: usize) -> TrainingSample {
         future_wrist_image: image(&mut next),
         instruction: format!("pick object {}", seed % 3),
         actions,
-        action_mask: vec![true, true, true, seed % 2 == 0],
+        action_mask: vec![true, true, true, seed.is_multiple_of(2)],
         intervening_actions: vec![vec![0.0; 7]; 2],
         teacher_features: None,
         state,

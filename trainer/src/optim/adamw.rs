@@ -297,7 +297,7 @@ impl ParamState {
         let scaled_exp_avg = self.exp_avg.f_mul_scalar(-step_size)?;
         let _ = target.shallow_clone().f_addcdiv_(&scaled_exp_avg, &denom)?;
         if self.master.is_some() {
-            let _ = self.param.f_copy_(&target)?;
+            self.param.f_copy_(&target)?;
         }
         Ok(())
     }

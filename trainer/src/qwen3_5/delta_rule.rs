@@ -214,7 +214,7 @@ mod tests {
                 diff < 1e-5,
                 "T={seq_len} chunk={chunk}: max |diff| = {diff}"
             );
-            worst = worst.max(diff as f64);
+            worst = worst.max(diff);
         }
         eprintln!("chunked vs recurrent gated delta rule: max |diff| {worst:.3e} over 10 lengths");
     }

@@ -56,7 +56,7 @@ impl GatedDeltaNet {
             nn::Init::Uniform { lo: 0.0, up: 1.0 },
         );
         tch::no_grad(|| {
-            let _ = a_log
+            a_log
                 .shallow_clone()
                 .copy_(&(Tensor::rand_like(&a_log) * 15.99 + 0.01).log());
         });

@@ -11,6 +11,8 @@ use crate::sgwam::batch::{BatchBuilder, TrainingSample};
 use crate::sgwam::{SgWamPolicy, TrainingBatch};
 
 /// The policy of a run (`model.kind`).
+// One value a run: boxing the larger variant would save nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum Policy {
     SgWam(SgWamPolicy),
@@ -49,12 +51,14 @@ impl Policy {
 }
 
 /// Builds the batches of one policy kind.
+#[allow(clippy::large_enum_variant)] // one value a run
 pub enum ModelBatchBuilder {
     SgWam(BatchBuilder),
     Baseline(BaselineBatchBuilder),
 }
 
 /// One batch, of the kind its policy reads.
+#[allow(clippy::large_enum_variant)] // a few batches in flight, each megabytes of tensors
 #[derive(Debug)]
 pub enum ModelBatch {
     SgWam(TrainingBatch),
@@ -93,7 +97,8 @@ impl ModelBatch {
         }
     }
 
-    /// Samples in the batch.
+    /// Samples in the batch (never zero: the builders refuse an empty one).
+    #[allow(clippy::len_without_is_empty)]
     pub fn len(&self) -> i64 {
         match self {
             ModelBatch::SgWam(batch) => batch.actions.size()[0],

@@ -507,7 +507,7 @@ mod tests {
         // Sample 1: one valid step with squared error 4.
         let recorded = Tensor::zeros([2, 3, 2], (Kind::Float, Device::Cpu));
         let predicted = Tensor::from_slice(&[
-            1.0f32, 1.0, 1.0, 2.23606797, 100.0, 100.0, //
+            1.0f32, 1.0, 1.0, 2.236_068, 100.0, 100.0, //
             2.0, 2.0, 50.0, 50.0, 50.0, 50.0,
         ])
         .view([2, 3, 2]);

@@ -403,7 +403,7 @@ impl Trainer {
             let last = self.step == self.config.train.total_steps;
             if let Some(root) = checkpoint_root
                 && self.sync.rank() == 0
-                && (last || (every > 0 && self.step % every == 0))
+                && (last || (every > 0 && self.step.is_multiple_of(every)))
             {
                 let url = self.save_checkpoint(root)?;
                 tracing::info!(step = self.step, %url, "checkpoint written");
