@@ -84,11 +84,13 @@ struct Upload {
 }
 
 impl JsonlSink {
-    /// Appends to the local file `path` (created with its directory).
+    /// Appends to the local file `path` (created with its directory). A last line cut short
+    /// (a run killed mid-write) is dropped first, so the lines appended stay whole.
     pub fn create(path: &Path) -> anyhow::Result<Self> {
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent)?;
         }
+        drop_partial_last_line(path).with_context(|| format!("repairing {}", path.display()))?;
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -125,6 +127,23 @@ impl JsonlSink {
         });
         Ok(sink)
     }
+}
+
+/// Truncates `path` after its last newline when it does not end in one.
+fn drop_partial_last_line(path: &Path) -> std::io::Result<()> {
+    let bytes = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(err) if err.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(err) => return Err(err),
+    };
+    if bytes.last().is_none_or(|&b| b == b'\n') {
+        return Ok(());
+    }
+    let whole = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)?
+        .set_len(whole as u64)
 }
 
 impl MetricsSink for JsonlSink {
@@ -172,5 +191,50 @@ impl MetricsSink for FanOut<'_> {
             sink.flush()?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A run killed mid-line leaves half a record; the resumed run's sink drops it, so every
+    /// line of the file parses.
+    #[test]
+    fn a_line_cut_short_is_dropped_before_appending() {
+        let dir = std::env::temp_dir().join(format!("sgwam-jsonl-{}", std::process::id()));
+        let path = dir.join("metrics.jsonl");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(&path, "{\"step\":1}\n{\"step\":2,\"loss").unwrap();
+        let mut sink = JsonlSink::create(&path).unwrap();
+        sink.record(&StepMetrics {
+            step: 2,
+            loss_act: 0.5,
+            loss_geo: None,
+            loss_pred: None,
+            loss_total: 0.5,
+            grad_norm: 1.0,
+            lr: BTreeMap::new(),
+            samples_per_sec: 10.0,
+            skipped_steps: 0,
+            skipped: false,
+        })
+        .unwrap();
+        sink.flush().unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let steps: Vec<u64> = text
+            .lines()
+            .map(|line| {
+                serde_json::from_str::<serde_json::Value>(line).unwrap()["step"]
+                    .as_u64()
+                    .unwrap()
+            })
+            .collect();
+        assert_eq!(steps, vec![1, 2]);
+        // A file that ends whole, or a new one, is left as it is.
+        drop_partial_last_line(&path).unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), text);
+        drop_partial_last_line(&dir.join("missing.jsonl")).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
     }
 }
