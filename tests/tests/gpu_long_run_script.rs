@@ -113,42 +113,46 @@ impl Ladder {
             bin,
         }
     }
+
+    /// Runs the script at toy scale on the CPU (4 episodes, batch 4, one evaluation episode
+    /// of 5 steps a suite) with `envs` on top; asserts it succeeds.
+    fn run(&self, envs: &[(&str, &str)]) {
+        let status = Command::new(self.root.join("scripts/gpu-ladder.sh"))
+            .args([self.bin.to_str().unwrap(), "600"])
+            .current_dir(&self.scratch)
+            .envs([
+                ("DEVICE", "cpu"),
+                ("EPISODES", "4"),
+                ("SYNTH_THREADS", "2"),
+                ("DATA_THREADS", "1"),
+                ("SETS", "optim.warmup_steps=1 train.batch_size=4"),
+                ("EVAL_EPISODES", "1"),
+                ("EVAL_TASKS", "1"),
+                ("EVAL_MAX_STEPS", "5"),
+                ("PACK_TO", self.pack_to.to_str().unwrap()),
+            ])
+            .envs(envs.iter().copied())
+            .status()
+            .expect("running scripts/gpu-ladder.sh");
+        assert!(
+            status.success(),
+            "the script failed; see {}",
+            self.scratch.display()
+        );
+    }
 }
 
 #[test]
 fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_suite_and_packs() {
-    let Ladder {
-        root,
-        scratch,
-        pack_to,
-        bin,
-    } = Ladder::new("sgwam-ladder");
-    let status = Command::new(root.join("scripts/gpu-ladder.sh"))
-        .args([bin.to_str().unwrap(), "600"])
-        .current_dir(&scratch)
-        .envs([
-            ("DEVICE", "cpu"),
-            // Each rung's steps from its entry, both trained and evaluated at once.
-            ("RUNGS", "state_mlp:3 pixel_resnet:2"),
-            ("SIDE_BY_SIDE", "1"),
-            ("EPISODES", "4"),
-            ("SYNTH_THREADS", "2"),
-            ("SYNTH_ARGS", "--perturbation 0.05"),
-            ("DATA_THREADS", "1"),
-            ("SETS", "optim.warmup_steps=1 train.batch_size=4"),
-            ("EVAL_EPISODES", "1"),
-            ("EVAL_TASKS", "1"),
-            ("EVAL_MAX_STEPS", "5"),
-            ("PACK_TO", pack_to.to_str().unwrap()),
-        ])
-        .status()
-        .expect("running scripts/gpu-ladder.sh");
+    let ladder = Ladder::new("sgwam-ladder");
+    let (scratch, pack_to) = (&ladder.scratch, &ladder.pack_to);
+    ladder.run(&[
+        // Each rung's steps from its entry, both trained and evaluated at once.
+        ("RUNGS", "state_mlp:3 pixel_resnet:2"),
+        ("SIDE_BY_SIDE", "1"),
+        ("SYNTH_ARGS", "--perturbation 0.05"),
+    ]);
     let work = scratch.join("runs/ladder");
-    assert!(
-        status.success(),
-        "the script failed; see {}",
-        work.display()
-    );
 
     let manifest = std::fs::read_to_string(work.join("store/manifest.json")).unwrap();
     assert!(
@@ -178,7 +182,7 @@ fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_
     }
     let packed = pack_to.join("ladder.tar.gz");
     assert!(packed.metadata().unwrap().len() > 0, "{}", packed.display());
-    let _ = std::fs::remove_dir_all(&scratch);
+    let _ = std::fs::remove_dir_all(scratch);
 }
 
 /// A rung trained over two calls, as a training longer than one machine call is: the first
@@ -186,37 +190,10 @@ fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_
 /// folder to four steps and evaluates.
 #[test]
 fn the_ladder_script_resumes_a_rung_in_a_later_call() {
-    let Ladder {
-        root,
-        scratch,
-        pack_to,
-        bin,
-    } = Ladder::new("sgwam-ladder-resume");
+    let ladder = Ladder::new("sgwam-ladder-resume");
+    let (scratch, pack_to) = (&ladder.scratch, &ladder.pack_to);
     let call = |rungs: &str, extra: &[(&str, &str)]| {
-        let status = Command::new(root.join("scripts/gpu-ladder.sh"))
-            .args([bin.to_str().unwrap(), "600"])
-            .current_dir(&scratch)
-            .envs([
-                ("DEVICE", "cpu"),
-                ("RUNGS", rungs),
-                ("RESUME", "1"),
-                ("EPISODES", "4"),
-                ("SYNTH_THREADS", "2"),
-                ("DATA_THREADS", "1"),
-                ("SETS", "optim.warmup_steps=1 train.batch_size=4"),
-                ("EVAL_EPISODES", "1"),
-                ("EVAL_TASKS", "1"),
-                ("EVAL_MAX_STEPS", "5"),
-                ("PACK_TO", pack_to.to_str().unwrap()),
-            ])
-            .envs(extra.iter().copied())
-            .status()
-            .expect("running scripts/gpu-ladder.sh");
-        assert!(
-            status.success(),
-            "the script failed; see {}",
-            scratch.display()
-        );
+        ladder.run(&[[("RUNGS", rungs), ("RESUME", "1")].as_slice(), extra].concat());
     };
     let run = scratch.join("runs/ladder/state_mlp");
 
@@ -226,7 +203,7 @@ fn the_ladder_script_resumes_a_rung_in_a_later_call() {
         !scratch.join("runs/ladder/state_mlp-eval-spatial").exists(),
         "NO_EVAL skips evaluation"
     );
-    let mut parts: Vec<_> = std::fs::read_dir(&pack_to)
+    let mut parts: Vec<_> = std::fs::read_dir(pack_to)
         .unwrap()
         .map(|entry| entry.unwrap().path())
         .filter(|path| {
@@ -266,5 +243,5 @@ fn the_ladder_script_resumes_a_rung_in_a_later_call() {
         .unwrap();
     let eval: serde_json::Value = serde_json::from_str(&eval).unwrap();
     assert_eq!(eval["step"], 4);
-    let _ = std::fs::remove_dir_all(&scratch);
+    let _ = std::fs::remove_dir_all(scratch);
 }
