@@ -7,8 +7,8 @@
 //! [`chunked_gated_delta_rule`] is what the model runs: it processes chunks of 64 tokens with
 //! matrix products (a WY/UT transform solved by a unit-triangular solve) and carries the state
 //! only between chunks. A sequence of at most [`SINGLE_CHUNK_MAX`] tokens is one chunk
-//! ([`chunk_size_for`]): the same function, with no state at all. [`recurrent_gated_delta_rule`] is the token-by-token definition above,
-//! kept as the test oracle for the chunked form.
+//! ([`chunk_size_for`]): the same function, with no state at all. [`recurrent_gated_delta_rule`]
+//! is the token-by-token definition above, kept as the test oracle for the chunked form.
 
 use tch::{Kind, Tensor};
 
@@ -98,19 +98,21 @@ pub fn chunked_gated_delta_rule(inputs: &DeltaRuleInputs, chunk_size: i64) -> Te
     let key_t = key.transpose(-1, -2);
     let ut_system = k_beta.matmul(&key_t) * &pairwise_decay;
     let intra_chunk = query.matmul(&key_t) * &pairwise_decay;
-    let decayed_k_beta = &k_beta * cum_decay.exp().unsqueeze(-1);
     // (I + strictly_lower(A))⁻¹ applied to the right-hand sides; the solve ignores A's diagonal.
     let new_values = ut_system.linalg_solve_triangular(&v_beta, false, true, true);
-    if n_chunks == 1 {
-        // The state is zero throughout: the output is the intra-chunk term alone.
-        return intra_chunk
-            .matmul(&new_values)
-            .squeeze_dim(2)
+    // `[B, H, T_padded, d_v]` -> `[B, T, H, d_v]` in the inputs' kind.
+    let finish = |outputs: Tensor| {
+        outputs
             .narrow(2, 0, seq_len)
             .transpose(1, 2)
             .contiguous()
-            .to_kind(output_kind);
+            .to_kind(output_kind)
+    };
+    if n_chunks == 1 {
+        // The state is zero throughout: the output is the intra-chunk term alone.
+        return finish(intra_chunk.matmul(&new_values).squeeze_dim(2));
     }
+    let decayed_k_beta = &k_beta * cum_decay.exp().unsqueeze(-1);
     let k_cum_decay = ut_system.linalg_solve_triangular(&decayed_k_beta, false, true, true);
 
     let query = &query * cum_decay.exp().unsqueeze(-1);
@@ -127,11 +129,7 @@ pub fn chunked_gated_delta_rule(inputs: &DeltaRuleInputs, chunk_size: i64) -> Te
         state =
             &state * chunk_decay.select(2, i) + key.select(2, i).transpose(-1, -2).matmul(&v_new);
     }
-    Tensor::cat(&outputs, 2)
-        .narrow(2, 0, seq_len)
-        .transpose(1, 2)
-        .contiguous()
-        .to_kind(output_kind)
+    finish(Tensor::cat(&outputs, 2))
 }
 
 /// The token-by-token definition. Returns `[B, T, H, d_v]` in the kind of `query`.
