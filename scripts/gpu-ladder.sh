@@ -9,7 +9,8 @@
 # store is runs/ladder/store. RUNGS (default pixel_resnet) lists the configs; DATA_THREADS
 # (12) sets their decoding threads and SETS adds `PATH=VALUE` overrides; MIN_STEPS (1000)
 # bounds a rung's steps from below, STEPS (unset: calibrated to the time) sets them; EPISODES
-# (2000: 50 per task), EVAL_EPISODES (10 per task: 100 a suite), EVAL_TASKS (10 a suite),
+# (2000: 50 per task), EVAL_SUITES (spatial object goal long), EVAL_EPISODES (10 per task:
+# 100 a suite), EVAL_TASKS (10 a suite, the first of each),
 # EVAL_MAX_STEPS (400), PACK_WEIGHTS (1: also pack each rung's last checkpoint), TRAIN_LIMIT_S (a rung's training time, unset: no limit), CAL_STEPS (40), RESERVE_S
 # (time kept for evaluation, 150) and DEVICE (cuda) tune it. Results are packed into
 # PACK_TO/PACK_NAME.tar.gz (ladder) after every stage, so a run cut short keeps what it
@@ -102,7 +103,7 @@ run_rung() {
   [ -n "$checkpoint" ] && [ "${NO_EVAL:-0}" != 1 ] || return 0
   # One evaluator a suite, side by side (the simulator runs on the CPU), each packed as it
   # ends, so a call cut short keeps the suites that finished.
-  for suite in spatial object goal long; do
+  for suite in ${EVAL_SUITES:-spatial object goal long}; do
     if "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --suite "$suite" \
       --episodes-per-task "${EVAL_EPISODES:-10}" --tasks-per-suite "${EVAL_TASKS:-10}" \
       --max-steps "${EVAL_MAX_STEPS:-400}" --out "$run-eval-$suite" \

@@ -4,7 +4,8 @@
 //! within the step limit. The perturbation suite repeats the four suites under one of seven
 //! LIBERO-Plus-style perturbations per episode.
 //!
-//! All episodes of one task run in lockstep, so one batched forward pass serves them all.
+//! Up to `batch_episodes` episodes, across tasks and suites, run in lockstep, so one batched
+//! forward pass serves them all; their simulators step and render on every core meanwhile.
 
 use std::path::{Path, PathBuf};
 
@@ -47,6 +48,8 @@ pub struct EvalConfig {
     pub seed: u64,
     /// Main-view image strips of the first episode of each task are written here.
     pub strips: Option<PathBuf>,
+    /// Most episodes run in lockstep, one policy call serving all of them.
+    pub batch_episodes: usize,
 }
 
 impl Default for EvalConfig {
@@ -61,6 +64,7 @@ impl Default for EvalConfig {
             image_size: 128,
             seed: 1_000_003,
             strips: None,
+            batch_episodes: 256,
         }
     }
 }
@@ -260,179 +264,258 @@ fn evaluate_actor(
     config: &EvalConfig,
     mut progress: impl FnMut(&str),
 ) -> anyhow::Result<EvalReport> {
-    let mut episodes = Vec::new();
-    let mut conditions: Vec<Option<Perturbation>> = vec![None];
-    conditions.extend(config.perturbations.iter().copied().map(Some));
-    for perturbation in conditions {
-        for &suite in &config.suites {
-            for task_id in 0..config.tasks_per_suite.min(TASKS_PER_SUITE) {
-                let results = run_task(&mut actor, config, suite, task_id, perturbation)
-                    .with_context(|| format!("{} task {task_id}", suite.name()))?;
-                episodes.extend(results);
+    let (tasks, planned) = plan(config);
+    let mut left: Vec<u32> = vec![0; tasks.len()];
+    for p in &planned {
+        left[p.task] += 1;
+    }
+    let mut episodes = Vec::with_capacity(planned.len());
+    for group in planned.chunks(config.batch_episodes.max(1)) {
+        let ended = run_lockstep(&mut actor, config, group, &mut |p: &Planned| {
+            left[p.task] -= 1;
+            if left[p.task] == 0 {
+                let (perturbation, suite, task_id) = tasks[p.task];
                 progress(&format!(
                     "{} / {} / task {task_id}",
                     perturbation.map_or("none", Perturbation::name),
                     suite.name()
                 ));
             }
-        }
+        })?;
+        episodes.extend(ended);
     }
     Ok(EvalReport::from_episodes(config.clone(), episodes))
 }
 
-/// The episodes of one task, in lockstep.
-fn run_task(
-    actor: &mut Actor<'_>,
-    config: &EvalConfig,
+/// A task of the evaluation: its perturbation, suite and id.
+type TaskKey = (Option<Perturbation>, Suite, u32);
+
+/// One episode the evaluation will run.
+#[derive(Debug, Clone, Copy)]
+struct Planned {
+    perturbation: Option<Perturbation>,
     suite: Suite,
     task_id: u32,
-    perturbation: Option<Perturbation>,
+    episode: u32,
+    /// Index of its task in [`plan`]'s task list.
+    task: usize,
+}
+
+impl Planned {
+    fn seed(&self, config: &EvalConfig) -> u64 {
+        derive_seed(&[
+            config.seed,
+            self.suite as u64,
+            self.task_id as u64,
+            self.episode as u64,
+        ])
+    }
+}
+
+/// Every task and every episode, perturbation by perturbation, suite by suite, task by task.
+fn plan(config: &EvalConfig) -> (Vec<TaskKey>, Vec<Planned>) {
+    let mut conditions: Vec<Option<Perturbation>> = vec![None];
+    conditions.extend(config.perturbations.iter().copied().map(Some));
+    let mut tasks = Vec::new();
+    let mut planned = Vec::new();
+    for perturbation in conditions {
+        for &suite in &config.suites {
+            for task_id in 0..config.tasks_per_suite.min(TASKS_PER_SUITE) {
+                let task = tasks.len();
+                tasks.push((perturbation, suite, task_id));
+                planned.extend((0..config.episodes_per_task).map(|episode| Planned {
+                    perturbation,
+                    suite,
+                    task_id,
+                    episode,
+                    task,
+                }));
+            }
+        }
+    }
+    (tasks, planned)
+}
+
+/// Runs `group`'s episodes in lockstep, one policy call a round for every episode still
+/// going, and returns their results in `group`'s order. `ended` is told as each one ends.
+fn run_lockstep(
+    actor: &mut Actor<'_>,
+    config: &EvalConfig,
+    group: &[Planned],
+    ended: &mut dyn FnMut(&Planned),
 ) -> anyhow::Result<Vec<EpisodeResult>> {
     let sim_config = SimConfig {
         image_size: config.image_size,
         max_steps: config.max_steps,
     };
-    let label = perturbation.map_or("none", Perturbation::name);
-    let mut envs: Vec<Episode> = (0..config.episodes_per_task)
-        .map(|episode| {
-            let seed = derive_seed(&[config.seed, suite as u64, task_id as u64, episode as u64]);
-            Episode::new(sim_config, suite, task_id, seed, perturbation)
-        })
-        .collect();
-    let mut experts: Vec<ScriptedExpert> = envs
-        .iter()
-        .map(|e| ScriptedExpert::new(derive_seed(&[e.seed, 0xE4E4])))
-        .collect();
-    let mut strip = config.strips.as_ref().map(|_| Vec::new());
-    let mut queries = 0usize;
-    while envs.iter().any(|e| e.outcome.is_none()) {
-        let active: Vec<usize> = (0..envs.len())
-            .filter(|&i| envs[i].outcome.is_none())
-            .collect();
-        let inputs: Vec<PolicyInput> = active.iter().map(|&i| envs[i].input()).collect();
-        // The strip shows what the policy saw (perturbations included) every few queries.
-        if let (Some(strip), Some(0)) = (strip.as_mut(), active.first())
-            && queries.is_multiple_of(STRIP_EVERY_QUERIES)
-            && strip.len() < STRIP_FRAMES
-        {
-            strip.push(inputs[0].images[0].clone());
+    let mut envs: Vec<Episode> = parallel_map(group.to_vec(), |planned| {
+        Episode::new(sim_config, planned, planned.seed(config), config)
+    });
+    let with_expert = matches!(actor, Actor::ScriptedExpert);
+    if with_expert {
+        for env in &mut envs {
+            env.expert = Some(ScriptedExpert::new(derive_seed(&[env.seed, 0xE4E4])));
         }
-        queries += 1;
-        let policy = match actor {
-            Actor::Policy(policy) => policy,
+    }
+    loop {
+        let mut active: Vec<&mut Episode> =
+            envs.iter_mut().filter(|e| e.outcome.is_none()).collect();
+        if active.is_empty() {
+            break;
+        }
+        let plans: Vec<Vec<[f32; 7]>> = match actor {
+            // The expert acts on the simulator's state; only a strip needs the views.
             Actor::ScriptedExpert => {
-                for &i in &active {
-                    for _ in 0..config.replan_steps {
-                        let action = experts[i].act(&envs[i].sim);
-                        envs[i].step(&action);
-                        if envs[i].outcome.is_some() {
-                            break;
-                        }
-                    }
+                for env in active.iter_mut().filter(|e| e.strip.is_some()) {
+                    env.input();
                 }
-                continue;
+                vec![Vec::new(); active.len()]
+            }
+            Actor::Policy(policy) => {
+                let inputs = parallel_map_mut(&mut active, |env| env.input());
+                let chunks = policy.chunks(&inputs)?;
+                executed_actions(chunks, inputs.len(), config.replan_steps)?
             }
         };
-        let chunks = policy.chunks(&inputs)?;
-        anyhow::ensure!(
-            chunks.len() == inputs.len(),
-            "the policy answered {} of {} observations",
-            chunks.len(),
-            inputs.len()
-        );
-        for (&i, chunk) in active.iter().zip(&chunks) {
+        let replan_steps = config.replan_steps;
+        let mut work: Vec<(&mut Episode, Vec<[f32; 7]>)> = active.into_iter().zip(plans).collect();
+        parallel_map_mut(&mut work, |(env, actions)| {
+            env.execute(actions, replan_steps)
+        });
+        // Everything in `work` was going before this round.
+        for (env, _) in &work {
+            if env.outcome.is_some() {
+                ended(&env.planned);
+            }
+        }
+    }
+    envs.into_iter().map(|env| env.finish(config)).collect()
+}
+
+/// The actions of each chunk that will run, checked: one chunk an observation, none empty,
+/// 7 values an action, at most `replan_steps` of each.
+fn executed_actions(
+    chunks: Vec<Vec<Vec<f32>>>,
+    observations: usize,
+    replan_steps: usize,
+) -> anyhow::Result<Vec<Vec<[f32; 7]>>> {
+    anyhow::ensure!(
+        chunks.len() == observations,
+        "the policy answered {} of {observations} observations",
+        chunks.len(),
+    );
+    chunks
+        .into_iter()
+        .map(|chunk| {
             anyhow::ensure!(
                 !chunk.is_empty(),
                 "the policy returned an empty action chunk"
             );
-            for action in chunk.iter().take(config.replan_steps) {
-                let action: [f32; 7] = action.as_slice().try_into().with_context(|| {
-                    format!("the policy's actions have {} values, not 7", action.len())
-                })?;
-                envs[i].step(&action);
-                if envs[i].outcome.is_some() {
-                    break;
-                }
-            }
-        }
-    }
-    if let (Some(dir), Some(frames)) = (&config.strips, strip) {
-        let name = format!("{label}-{}-task{task_id:02}-ep0.png", suite.name());
-        write_strip(&dir.join(name), &frames)?;
-    }
-    Ok(envs
-        .into_iter()
-        .enumerate()
-        .map(|(episode, env)| {
-            let (success, steps) = env.outcome.expect("every episode ended");
-            let goals = env.sim.goals().len();
-            EpisodeResult {
-                suite: suite.name().into(),
-                perturbation: label.into(),
-                task_id,
-                episode: episode as u32,
-                success,
-                steps,
-                grasped: env.grasped,
-                goals_done: (0..goals).filter(|&g| env.sim.goal_done(g)).count() as u32,
-                goals: goals as u32,
-            }
+            chunk
+                .iter()
+                .take(replan_steps)
+                .map(|action| {
+                    action.as_slice().try_into().with_context(|| {
+                        format!("the policy's actions have {} values, not 7", action.len())
+                    })
+                })
+                .collect()
         })
-        .collect())
+        .collect()
+}
+
+/// `f` over `items` on up to the machine's cores, results in order. Simulating and
+/// rendering an episode is independent of every other, and a policy call waits for all.
+fn parallel_map<T: Send, R: Send>(items: Vec<T>, f: impl Fn(T) -> R + Sync) -> Vec<R> {
+    let mut items: Vec<Option<T>> = items.into_iter().map(Some).collect();
+    parallel_map_mut(&mut items, |item| f(item.take().expect("taken once")))
+}
+
+/// [`parallel_map`] over mutable references.
+fn parallel_map_mut<T: Send, R: Send>(items: &mut [T], f: impl Fn(&mut T) -> R + Sync) -> Vec<R> {
+    /// Fewer episodes than this a thread cost more to hand out than to run in place.
+    const MIN_PER_THREAD: usize = 4;
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(items.len().div_ceil(MIN_PER_THREAD))
+        .max(1);
+    if threads == 1 {
+        return items.iter_mut().map(f).collect();
+    }
+    let per_thread = items.len().div_ceil(threads);
+    let f = &f;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = items
+            .chunks_mut(per_thread)
+            .map(|part| scope.spawn(move || part.iter_mut().map(f).collect::<Vec<R>>()))
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("an evaluation thread panicked"))
+            .collect()
+    })
 }
 
 /// One simulated episode and its perturbation.
 struct Episode {
+    planned: Planned,
     sim: TabletopSim,
-    observation: Observation,
+    /// The views and state now; rendered when the policy asks, not after every step.
+    observation: Option<Observation>,
     instruction: String,
-    perturbation: Option<Perturbation>,
     seed: u64,
     rng: Rng,
+    /// Acts instead of a policy when the scripted expert is evaluated.
+    expert: Option<ScriptedExpert>,
     outcome: Option<(bool, u32)>,
     /// The gripper has held a goal's object.
     grasped: bool,
+    /// What the policy saw, for the first episode of each task when strips are written.
+    strip: Option<Vec<RgbImage>>,
+    queries: usize,
 }
 
 impl Episode {
-    fn new(
-        config: SimConfig,
-        suite: Suite,
-        task_id: u32,
-        seed: u64,
-        perturbation: Option<Perturbation>,
-    ) -> Self {
-        let mut sim = TabletopSim::new(config, suite.task(task_id), seed);
-        let mut observation = sim.observe();
-        if let Some(p) = perturbation {
-            observation = p.prepare(&mut sim, seed);
-        }
+    fn new(sim_config: SimConfig, planned: Planned, seed: u64, config: &EvalConfig) -> Self {
+        let mut sim = TabletopSim::new(sim_config, planned.suite.task(planned.task_id), seed);
+        let perturbation = planned.perturbation;
+        let observation = perturbation.map(|p| p.prepare(&mut sim, seed));
         let instruction = match perturbation {
             Some(p) => p.instruction(sim.instruction(), seed),
             None => sim.instruction().to_string(),
         };
+        let strip = (config.strips.is_some() && planned.episode == 0).then(Vec::new);
         Self {
+            planned,
             sim,
             observation,
             instruction,
-            perturbation,
             seed,
             rng: Rng::new(derive_seed(&[seed, 0x5E05])),
+            expert: None,
             outcome: None,
             grasped: false,
+            strip,
+            queries: 0,
         }
     }
 
     /// What the policy sees now (camera perturbations applied).
     fn input(&mut self) -> PolicyInput {
-        let (mut main, mut wrist) = (
-            self.observation.main.clone(),
-            self.observation.wrist.clone(),
-        );
-        if let Some(p) = self.perturbation {
+        let observation = self.observation.get_or_insert_with(|| self.sim.observe());
+        let (mut main, mut wrist) = (observation.main.clone(), observation.wrist.clone());
+        let mut state = observation.state.clone();
+        if let Some(p) = self.planned.perturbation {
             p.apply_to_views(&mut main, &mut wrist, self.seed, &mut self.rng);
         }
-        let mut state = self.observation.state.clone();
+        // The strip shows what the policy saw (perturbations included) every few queries.
+        if let Some(strip) = self.strip.as_mut()
+            && self.queries.is_multiple_of(STRIP_EVERY_QUERIES)
+            && strip.len() < STRIP_FRAMES
+        {
+            strip.push(main.clone());
+        }
+        self.queries += 1;
         state.extend(self.sim.privileged_state());
         PolicyInput {
             images: vec![main, wrist],
@@ -441,15 +524,65 @@ impl Episode {
         }
     }
 
-    fn step(&mut self, action: &[f32; 7]) {
+    /// Runs `actions` (the expert's own, `replan_steps` of them, when it acts) until the
+    /// episode ends.
+    fn execute(&mut self, actions: &[[f32; 7]], replan_steps: usize) {
+        if let Some(mut expert) = self.expert.take() {
+            for _ in 0..replan_steps {
+                let action = expert.act(&self.sim);
+                if self.step(&action) {
+                    break;
+                }
+            }
+            self.expert = Some(expert);
+            return;
+        }
+        for action in actions {
+            if self.step(action) {
+                break;
+            }
+        }
+    }
+
+    /// One simulator step; whether the episode has ended.
+    fn step(&mut self, action: &[f32; 7]) -> bool {
         let outcome = self.sim.step(action);
+        self.observation = None;
         let held = self.sim.world().held();
         self.grasped |= self.sim.goals().iter().any(|g| Some(g.object) == held);
         if outcome.done {
             self.outcome = Some((outcome.success, outcome.steps));
-        } else {
-            self.observation = self.sim.observe();
         }
+        outcome.done
+    }
+
+    /// The result, and the strip written where the config says.
+    fn finish(self, config: &EvalConfig) -> anyhow::Result<EpisodeResult> {
+        let Planned {
+            perturbation,
+            suite,
+            task_id,
+            episode,
+            ..
+        } = self.planned;
+        let label = perturbation.map_or("none", Perturbation::name);
+        if let (Some(dir), Some(frames)) = (&config.strips, &self.strip) {
+            let name = format!("{label}-{}-task{task_id:02}-ep0.png", suite.name());
+            write_strip(&dir.join(name), frames)?;
+        }
+        let (success, steps) = self.outcome.expect("every episode ended");
+        let goals = self.sim.goals().len();
+        Ok(EpisodeResult {
+            suite: suite.name().into(),
+            perturbation: label.into(),
+            task_id,
+            episode,
+            success,
+            steps,
+            grasped: self.grasped,
+            goals_done: (0..goals).filter(|&g| self.sim.goal_done(g)).count() as u32,
+            goals: goals as u32,
+        })
     }
 }
 
@@ -507,38 +640,59 @@ mod tests {
 
     /// A "policy" that replays the scripted expert on mirror copies of the evaluator's
     /// episodes (same seeds, same executed actions, hence the same states): a competent
-    /// policy must be scored as one.
+    /// policy must be scored as one. It checks that every observation it is given is the
+    /// one its mirror's state renders now, and counts the observations of each call.
     struct ExpertMirror {
         config: EvalConfig,
-        tasks: Vec<(Suite, u32)>,
-        next_task: usize,
-        mirrors: Vec<(TabletopSim, sgwam_dataset::sim::ScriptedExpert, bool)>,
+        planned: Vec<Planned>,
+        next: usize,
+        mirrors: Vec<(TabletopSim, ScriptedExpert, bool)>,
+        calls: Vec<usize>,
+    }
+
+    impl ExpertMirror {
+        fn new(config: &EvalConfig) -> Self {
+            Self {
+                config: config.clone(),
+                planned: plan(config).1,
+                next: 0,
+                mirrors: Vec::new(),
+                calls: Vec::new(),
+            }
+        }
+
+        /// The evaluator's next lockstep group, in its order.
+        fn next_group(&mut self) {
+            let sim_config = SimConfig {
+                image_size: self.config.image_size,
+                max_steps: self.config.max_steps,
+            };
+            let end = (self.next + self.config.batch_episodes).min(self.planned.len());
+            self.mirrors = self.planned[self.next..end]
+                .iter()
+                .map(|p| {
+                    let seed = p.seed(&self.config);
+                    let sim = TabletopSim::new(sim_config, p.suite.task(p.task_id), seed);
+                    (sim, ScriptedExpert::new(seed), false)
+                })
+                .collect();
+            self.next = end;
+        }
     }
 
     impl ChunkPolicy for ExpertMirror {
         fn chunks(&mut self, inputs: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
             if self.mirrors.iter().all(|(_, _, done)| *done) {
-                let (suite, task_id) = self.tasks[self.next_task];
-                self.next_task += 1;
-                let sim_config = SimConfig {
-                    image_size: self.config.image_size,
-                    max_steps: self.config.max_steps,
-                };
-                self.mirrors = (0..self.config.episodes_per_task)
-                    .map(|episode| {
-                        let seed = derive_seed(&[
-                            self.config.seed,
-                            suite as u64,
-                            task_id as u64,
-                            episode as u64,
-                        ]);
-                        let sim = TabletopSim::new(sim_config, suite.task(task_id), seed);
-                        (sim, sgwam_dataset::sim::ScriptedExpert::new(seed), false)
-                    })
-                    .collect();
+                self.next_group();
             }
+            self.calls.push(inputs.len());
+            let live = self.mirrors.iter_mut().filter(|m| !m.2);
             let mut chunks = Vec::new();
-            for (sim, expert, done) in self.mirrors.iter_mut().filter(|m| !m.2) {
+            for ((sim, expert, done), input) in live.zip(inputs) {
+                let now = sim.observe();
+                assert_eq!(input.images[0], now.main, "a stale main view");
+                assert_eq!(input.images[1], now.wrist, "a stale wrist view");
+                assert_eq!(input.state[..now.state.len()], now.state[..]);
                 let mut chunk = Vec::new();
                 for _ in 0..self.config.replan_steps {
                     let action = expert.act(sim);
@@ -568,18 +722,10 @@ mod tests {
             image_size: 16,
             ..EvalConfig::default()
         };
-        let tasks = config
-            .suites
-            .iter()
-            .flat_map(|&s| (0..config.tasks_per_suite).map(move |t| (s, t)))
-            .collect();
-        let mut expert = ExpertMirror {
-            config: config.clone(),
-            tasks,
-            next_task: 0,
-            mirrors: Vec::new(),
-        };
+        let mut expert = ExpertMirror::new(&config);
         let report = evaluate(&mut expert, &config, |_| {}).unwrap();
+        // All 18 episodes, across tasks and suites, share each policy call.
+        assert_eq!(expert.calls[0], 18);
         let all = &report.rates.iter().find(|(_, s, _)| s == "all").unwrap().2;
         assert_eq!(all.episodes, 18);
         assert!(all.rate >= 0.8, "the expert scored {all:?}");
@@ -601,6 +747,56 @@ mod tests {
                 .iter()
                 .filter(|e| e.success)
                 .all(|e| e.steps < 400)
+        );
+    }
+
+    #[test]
+    fn lockstep_groups_of_any_size_give_the_same_episodes_in_the_same_order() {
+        let config = EvalConfig {
+            suites: vec![Suite::Spatial, Suite::Object],
+            tasks_per_suite: 2,
+            episodes_per_task: 3,
+            image_size: 16,
+            ..EvalConfig::default()
+        };
+        let run = |batch_episodes: usize| {
+            let config = EvalConfig {
+                batch_episodes,
+                ..config.clone()
+            };
+            let mut expert = ExpertMirror::new(&config);
+            let mut tasks_done = Vec::new();
+            let report =
+                evaluate(&mut expert, &config, |t| tasks_done.push(t.to_string())).unwrap();
+            let episodes: Vec<_> = report
+                .episodes
+                .iter()
+                .map(|e| (e.suite.clone(), e.task_id, e.episode, e.success, e.steps))
+                .collect();
+            tasks_done.sort();
+            (
+                episodes,
+                tasks_done,
+                expert.calls.iter().copied().max().unwrap(),
+            )
+        };
+        let (all_at_once, tasks, widest) = run(256);
+        assert_eq!(widest, 12);
+        // Groups of 5 split tasks between groups; every task is still reported once.
+        let (in_fives, tasks_in_fives, widest_in_fives) = run(5);
+        assert_eq!(widest_in_fives, 5);
+        assert_eq!(in_fives, all_at_once);
+        assert_eq!(tasks_in_fives, tasks);
+        assert_eq!(tasks.len(), 4, "{tasks:?}");
+        let order: Vec<_> = all_at_once
+            .iter()
+            .map(|e| (e.0.clone(), e.1, e.2))
+            .collect();
+        let mut sorted = order.clone();
+        sorted.sort_by_key(|(suite, task, episode)| (suite != "spatial", *task, *episode));
+        assert_eq!(
+            order, sorted,
+            "episodes are reported suite by suite, task by task"
         );
     }
 

@@ -106,6 +106,9 @@ struct EvalSettings {
     /// Seed of the evaluation layouts.
     #[arg(long, default_value_t = 1_000_003)]
     layout_seed: u64,
+    /// Most episodes run in lockstep, one batched policy call serving all of them.
+    #[arg(long, default_value_t = 256)]
+    batch_episodes: usize,
     /// Writes eval.json, eval.md and rollout strips (strips/*.png) here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -212,6 +215,10 @@ impl EvalSettings {
         };
         anyhow::ensure!(self.replan_steps > 0, "--replan-steps must be at least 1");
         anyhow::ensure!(
+            self.batch_episodes > 0,
+            "--batch-episodes must be at least 1"
+        );
+        anyhow::ensure!(
             self.episodes_per_task > 0,
             "--episodes-per-task must be at least 1"
         );
@@ -225,6 +232,7 @@ impl EvalSettings {
             image_size: self.image_size,
             seed: self.layout_seed,
             strips: self.out.as_ref().map(|d| d.join("strips")),
+            batch_episodes: self.batch_episodes,
         })
     }
 }
