@@ -19,7 +19,9 @@
 # EPISODES says. A store with a geometry-teacher cache hands it to every rung as
 # `data.teacher_cache` (sgwam_small needs one). SIDE_BY_SIDE=1 trains and evaluates the
 # rungs concurrently on the one card; a RUNGS entry RUNG:STEPS fixes that rung's steps
-# (with SIDE_BY_SIDE every rung needs them, from its entry or STEPS: no calibration).
+# (with SIDE_BY_SIDE every rung needs them, from its entry or STEPS: no calibration), and
+# RUNG:STEPS:PATH=VALUE,... gives that entry overrides of its own (its run is RUNG-vI, I its
+# place in RUNGS), so one config compares variants side by side.
 # RESUME=1 trains each rung in runs/ladder/RUNG and continues from its latest checkpoint
 # there, so a later call on the same machine (or one handed the run folder) goes on from
 # where TRAIN_LIMIT_S stopped an earlier one; NO_EVAL=1 stops after training.
@@ -61,44 +63,48 @@ for extra in ${SETS:-}; do sets+=(--set "$extra"); done
 cache=$(ls -d "$work"/store/teacher-cache/* 2>/dev/null | head -1)
 
 run_rung() {
-  # An entry is RUNG or RUNG:STEPS.
-  local i=$1 entry=${rungs[$1]}
-  local rung=${entry%%:*} steps=${STEPS:-}
-  [ "$entry" != "$rung" ] && steps=${entry#*:}
-  local run="$work/$rung-$(date +%s)" checkpoint
+  # An entry is RUNG, RUNG:STEPS or RUNG:STEPS:PATH=VALUE,PATH=VALUE (that rung's own
+  # overrides; its runs are named RUNG-vI, I its place in RUNGS).
+  local i=$1 rung entry_steps entry_sets
+  IFS=: read -r rung entry_steps entry_sets <<<"${rungs[$1]}"
+  local steps=${entry_steps:-${STEPS:-}} name=$rung
+  [ -n "$entry_sets" ] && name="$rung-v$i"
+  local run="$work/$name-$(date +%s)" checkpoint
   local -a resume=()
-  if [ "${RESUME:-0}" = 1 ]; then run="$work/$rung"; resume=(--resume); fi
+  if [ "${RESUME:-0}" = 1 ]; then run="$work/$name"; resume=(--resume); fi
   local cal="$run-calibration" start per_step left share
   start=$(date +%s)
   local -a sets=("${sets[@]}")
+  local extra
+  for extra in ${entry_sets//,/ }; do sets+=(--set "$extra"); done
   case "$rung" in sgwam*) [ -n "$cache" ] && sets+=(--set "data.teacher_cache=$cache") ;; esac
   if [ -n "$steps" ]; then
-    log "$rung: $steps steps"
+    log "$name: $steps steps"
   else
   "$bin/sgwam-trainer" train --config "examples/ladder/$rung.yaml" --out "$cal" \
     --steps "${CAL_STEPS:-40}" --set optim.warmup_steps=1 --set train.checkpoint_every=0 \
-    "${sets[@]}" --device "$device" >"$cal.txt" 2>&1 || { log "$rung calibration failed"; pack; return 0; }
+    "${sets[@]}" --device "$device" >"$cal.txt" 2>&1 || { log "$name calibration failed"; pack; return 0; }
   # Start-up is counted in: an overestimate, so the budget holds.
   per_step=$(python3 -c "print(max(0.01, ($(date +%s) - $start) / ${CAL_STEPS:-40}))")
   left=$((limit - $(elapsed) - ${RESERVE_S:-150} * (${#rungs[@]} - i)))
   share=$((left / (${#rungs[@]} - i)))
   steps=$(python3 -c "print(max(${MIN_STEPS:-1000}, int($share / $per_step) // 500 * 500))")
-  log "$rung: $per_step s a step with start-up, $steps steps in ${share}s"
+  log "$name: $per_step s a step with start-up, $steps steps in ${share}s"
   fi
   # TRAIN_LIMIT_S stops a rung's training after that long; its last checkpoint is evaluated.
   timeout "${TRAIN_LIMIT_S:-0}" "$bin/sgwam-trainer" train --config "examples/ladder/$rung.yaml" \
     --out "$run" --steps "$steps" "${resume[@]}" "${sets[@]}" --device "$device" >>"$run.txt" 2>&1 \
-    || log "$rung training stopped (exit $?)"
+    || log "$name training stopped (exit $?)"
   checkpoint=$(last_checkpoint "$run")
-  log "$rung trained: $checkpoint"
+  log "$name trained: $checkpoint"
   pack
   # PACK_WEIGHTS=1 also packs the last checkpoint with its weights and the store's manifest
   # (its action statistics), enough to evaluate it or resume from it elsewhere, in parts of
   # 15 MiB (cat weights-RUNG.tar.gz.part-* | tar -xz).
   if [ "${PACK_WEIGHTS:-0}" = 1 ] && [ -n "$checkpoint" ] && [ -n "${PACK_TO:-}" ]; then
-    rm -f "$PACK_TO/weights-$rung.tar.gz.part-"*
+    rm -f "$PACK_TO/weights-$name.tar.gz.part-"*
     tar -cz "$checkpoint" "$run/config.yaml" "$work/store/manifest.json" \
-      | split -b 15M - "$PACK_TO/weights-$rung.tar.gz.part-"
+      | split -b 15M - "$PACK_TO/weights-$name.tar.gz.part-"
   fi
   [ -n "$checkpoint" ] && [ "${NO_EVAL:-0}" != 1 ] || return 0
   # One evaluator a suite, side by side (the simulator runs on the CPU), each packed as it
@@ -107,16 +113,17 @@ run_rung() {
     if "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --suite "$suite" \
       --episodes-per-task "${EVAL_EPISODES:-10}" --tasks-per-suite "${EVAL_TASKS:-10}" \
       --max-steps "${EVAL_MAX_STEPS:-400}" --out "$run-eval-$suite" \
-      >"$run-eval-$suite.txt" 2>&1; then pack; else log "$rung $suite evaluation failed"; fi &
+      >"$run-eval-$suite.txt" 2>&1; then pack; else log "$name $suite evaluation failed"; fi &
   done
   wait
-  log "$rung evaluated"
+  log "$name evaluated"
   pack
 }
 
 if [ "${SIDE_BY_SIDE:-0}" = 1 ]; then
   for entry in "${rungs[@]}"; do
-    [ -n "${STEPS:-}" ] || [ "$entry" != "${entry%%:*}" ] \
+    IFS=: read -r _ entry_steps _ <<<"$entry"
+    [ -n "${STEPS:-}" ] || [ -n "$entry_steps" ] \
       || { log "SIDE_BY_SIDE needs STEPS or RUNG:STEPS ($entry)"; exit 1; }
   done
   for i in "${!rungs[@]}"; do run_rung "$i" & done

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::baseline::{BaselineConfig, PolicyKind};
 use crate::error::ConfigError;
-use crate::qwen3_5::Qwen3_5Config;
+use crate::qwen3_5::{Qwen3_5Config, byte_tokenizer};
 
 /// Most dynamics tokens a policy may have (the ablations use at most 16).
 pub const MAX_DYNAMICS_TOKENS: i64 = 256;
@@ -59,6 +59,8 @@ pub struct BackboneConfig {
     /// its random vision tower; this puts the two on one scale for small-scale experiments
     /// (docs/replication.md has what it changed). Only for presets, not `pretrained`.
     pub embedding_init_std: Option<f64>,
+    /// The tokenizer of a preset (a pretrained backbone brings its own).
+    pub tokenizer: TokenizerConfig,
 }
 
 impl Default for BackboneConfig {
@@ -67,6 +69,41 @@ impl Default for BackboneConfig {
             preset: "tiny".into(),
             pretrained: None,
             embedding_init_std: None,
+            tokenizer: TokenizerConfig::Bytes,
+        }
+    }
+}
+
+/// Most ids a trained tokenizer may have: the embedding table is this wide at most.
+pub const MAX_TOKENIZER_VOCAB: i64 = 1 << 16;
+
+/// How a preset backbone (random initialisation) turns instructions into tokens. Both keep
+/// Qwen3.5's byte-level pipeline and its special tokens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TokenizerConfig {
+    /// The 256 byte tokens and no merges: needs no data, so the demo and tests run anywhere,
+    /// but a small model reads each instruction letter by letter.
+    Bytes,
+    /// Byte-level BPE trained on the training data's instructions when training starts, up to
+    /// `vocab_size` ids (special tokens included), and kept in every checkpoint: words the
+    /// data uses become single tokens, as in Qwen's own vocabulary.
+    Bpe {
+        #[serde(default = "default_bpe_vocab_size")]
+        vocab_size: i64,
+    },
+}
+
+fn default_bpe_vocab_size() -> i64 {
+    1024
+}
+
+impl TokenizerConfig {
+    /// The embedding table's width this tokenizer needs; `None` keeps the preset's.
+    pub fn vocab_size(&self) -> Option<i64> {
+        match self {
+            Self::Bytes => None,
+            Self::Bpe { vocab_size } => Some(*vocab_size),
         }
     }
 }
@@ -219,6 +256,9 @@ impl SgWamConfig {
                 if let Some(std) = self.backbone.embedding_init_std {
                     config.text_config.initializer_range = std;
                 }
+                if let Some(vocab_size) = self.backbone.tokenizer.vocab_size() {
+                    config.text_config.vocab_size = vocab_size;
+                }
                 Ok(config)
             }
         }
@@ -255,6 +295,24 @@ impl SgWamConfig {
                 return Err(invalid(
                     "model.backbone.embedding_init_std",
                     format!("must be a positive number, got {std}"),
+                ));
+            }
+        }
+        if let Some(vocab_size) = self.backbone.tokenizer.vocab_size() {
+            if self.backbone.pretrained.is_some() {
+                return Err(invalid(
+                    "model.backbone.tokenizer",
+                    "trains a tokenizer for a preset; a pretrained backbone brings its own".into(),
+                ));
+            }
+            let min = byte_tokenizer::VOCAB_SIZE;
+            if !(min..=MAX_TOKENIZER_VOCAB).contains(&vocab_size) {
+                return Err(invalid(
+                    "model.backbone.tokenizer.vocab_size",
+                    format!(
+                        "must be in [{min}, {MAX_TOKENIZER_VOCAB}] (the byte and special tokens \
+                         take {min}), got {vocab_size}"
+                    ),
                 ));
             }
         }
@@ -377,5 +435,41 @@ mod tests {
                 .to_string()
                 .contains("ema_momentum")
         );
+    }
+
+    #[test]
+    fn a_trained_tokenizer_sets_the_embedding_width_and_is_checked() {
+        let bpe: SgWamConfig = serde_json::from_str(
+            r#"{"backbone": {"preset": "tiny-2d", "tokenizer": {"kind": "bpe"}}}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            bpe.backbone.tokenizer,
+            TokenizerConfig::Bpe { vocab_size: 1024 }
+        );
+        bpe.validate().unwrap();
+        assert_eq!(bpe.backbone_config().unwrap().text_config.vocab_size, 1024);
+        let bytes = SgWamConfig::default();
+        assert_eq!(
+            bytes.backbone_config().unwrap().text_config.vocab_size,
+            byte_tokenizer::VOCAB_SIZE
+        );
+
+        let mut small = bpe.clone();
+        small.backbone.tokenizer = TokenizerConfig::Bpe { vocab_size: 300 };
+        let err = small.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("model.backbone.tokenizer.vocab_size") && err.contains("300"),
+            "{err}"
+        );
+        let mut pretrained = bpe;
+        pretrained.backbone.pretrained = Some("/models/qwen".into());
+        let err = pretrained.validate().unwrap_err().to_string();
+        assert!(err.contains("model.backbone.tokenizer"), "{err}");
+        let err = serde_json::from_str::<SgWamConfig>(
+            r#"{"backbone": {"tokenizer": {"kind": "wordpiece"}}}"#,
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("wordpiece"), "{err}");
     }
 }

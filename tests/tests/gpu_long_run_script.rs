@@ -185,6 +185,48 @@ fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_
     let _ = std::fs::remove_dir_all(scratch);
 }
 
+/// Two variants of one config side by side, each with its own overrides, evaluated on the
+/// suites EVAL_SUITES names.
+#[test]
+fn the_ladder_script_compares_variants_of_one_rung_with_their_own_overrides() {
+    let ladder = Ladder::new("sgwam-ladder-variants");
+    let scratch = &ladder.scratch;
+    ladder.run(&[
+        (
+            "RUNGS",
+            "state_mlp:2:model.baseline.hidden=32 state_mlp:2:model.baseline.hidden=48,model.baseline.depth=2",
+        ),
+        ("SIDE_BY_SIDE", "1"),
+        ("EVAL_SUITES", "spatial"),
+    ]);
+    let work = scratch.join("runs/ladder");
+    let names: Vec<String> = std::fs::read_dir(&work)
+        .unwrap()
+        .map(|entry| entry.unwrap().file_name().into_string().unwrap())
+        .collect();
+    for (variant, hidden, depth) in [("state_mlp-v0-", 32, 3), ("state_mlp-v1-", 48, 2)] {
+        let run = names
+            .iter()
+            .find(|name| name.starts_with(variant) && !name.contains('.') && !name.contains("eval"))
+            .unwrap_or_else(|| panic!("no {variant} run in {names:?}"));
+        let config: serde_json::Value = serde_yaml::from_str(
+            &std::fs::read_to_string(work.join(run).join("config.yaml")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(config["model"]["baseline"]["hidden"], hidden, "{run}");
+        assert_eq!(config["model"]["baseline"]["depth"], depth, "{run}");
+        assert!(
+            work.join(format!("{run}-eval-spatial/eval.json")).is_file(),
+            "{run}"
+        );
+        assert!(
+            !work.join(format!("{run}-eval-goal")).exists(),
+            "only EVAL_SUITES run"
+        );
+    }
+    let _ = std::fs::remove_dir_all(scratch);
+}
+
 /// A rung trained over two calls, as a training longer than one machine call is: the first
 /// trains two steps and packs the checkpoint in parts, the second continues in the same run
 /// folder to four steps and evaluates.

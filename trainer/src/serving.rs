@@ -29,7 +29,7 @@ use crate::train::config::DataConfig;
 use crate::train::model::Policy;
 use crate::train::trainer::{
     ONLINE_FILE, TOKENIZER_FILE, checkpoint_architecture, checkpoint_config, checkpoint_tokenizer,
-    copy_into,
+    copy_into, preset_tokenizer,
 };
 
 /// Camera views per request: the main view, then the wrist view (the order of training).
@@ -227,7 +227,7 @@ impl ServedPolicy {
                 let tokenizer = match &model.backbone.pretrained {
                     _ if tokenizer_file.exists() => QwenTokenizer::from_file(&tokenizer_file)?,
                     Some(pretrained) => QwenTokenizer::from_file(&pretrained.join(TOKENIZER_FILE))?,
-                    None => QwenTokenizer::byte_level(),
+                    None => preset_tokenizer(&model, location)?,
                 };
                 (Policy::SgWam(policy), model, info, tokenizer)
             }

@@ -43,11 +43,32 @@ pub fn bytes_to_unicode() -> Vec<char> {
 
 /// The `tokenizer.json` document of the byte tokenizer.
 pub fn tokenizer_json() -> Value {
-    let vocab: serde_json::Map<String, Value> = bytes_to_unicode()
+    tokenizer_json_with_merges(&[])
+}
+
+/// The byte tokenizer with BPE `merges` (in rank order): each merged token takes the next id
+/// from [`VOCAB_SIZE`] on, so byte and special ids do not move.
+pub fn tokenizer_json_with_merges(merges: &[(String, String)]) -> Value {
+    let mut vocab: serde_json::Map<String, Value> = bytes_to_unicode()
         .into_iter()
         .enumerate()
         .map(|(id, c)| (c.to_string(), json!(id)))
         .collect();
+    // The special tokens are in the model's vocabulary too: `tokenizers` gives an added
+    // token the id the model has for it, else the next one past the model's vocabulary,
+    // which merges would move.
+    for (content, id) in SPECIAL_TOKENS {
+        vocab.insert(content.to_string(), json!(id));
+    }
+    let mut next = VOCAB_SIZE;
+    for (left, right) in merges {
+        // Two merges can spell the same token; it keeps its first id.
+        if let serde_json::map::Entry::Vacant(entry) = vocab.entry(format!("{left}{right}")) {
+            entry.insert(json!(next));
+            next += 1;
+        }
+    }
+    let merges: Vec<String> = merges.iter().map(|(l, r)| format!("{l} {r}")).collect();
     let added: Vec<Value> = SPECIAL_TOKENS
         .iter()
         .map(|(content, id)| {
@@ -70,6 +91,6 @@ pub fn tokenizer_json() -> Value {
         "decoder": byte_level,
         "model": {"type": "BPE", "dropout": null, "unk_token": null, "continuing_subword_prefix": "",
                   "end_of_word_suffix": "", "fuse_unk": false, "byte_fallback": false,
-                  "ignore_merges": false, "vocab": vocab, "merges": []},
+                  "ignore_merges": false, "vocab": vocab, "merges": merges},
     })
 }

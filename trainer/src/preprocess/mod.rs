@@ -2,6 +2,7 @@
 //! Qwen3.5 processor does: images first (main view, then wrist view), each wrapped in
 //! `<|vision_start|> … <|vision_end|>`, then the instruction, no chat template.
 
+pub mod bpe;
 pub mod byte_tokenizer;
 pub mod image;
 pub mod tokenizer;

@@ -33,6 +33,33 @@ impl QwenTokenizer {
             .expect("has <|endoftext|>")
     }
 
+    /// A tokenizer from the text of a `tokenizer.json`; `source` names it in errors.
+    pub fn from_json(json: &str, source: &str) -> Result<Self, ModelError> {
+        let inner: tokenizers::Tokenizer =
+            json.parse()
+                .map_err(|err: tokenizers::Error| ModelError::Tokenizer {
+                    path: PathBuf::from(source),
+                    message: err.to_string(),
+                })?;
+        Self::with_inner(inner, PathBuf::from(source))
+    }
+
+    /// The tokens of `text` and the pre-token (word) each belongs to; special tokens have
+    /// none.
+    pub fn pre_tokenized(&self, text: &str) -> Result<(Vec<String>, Vec<Option<u32>>), ModelError> {
+        let encoding = self
+            .inner
+            .encode(text, true)
+            .map_err(|err| ModelError::Tokenizer {
+                path: self.source.clone(),
+                message: err.to_string(),
+            })?;
+        Ok((
+            encoding.get_tokens().to_vec(),
+            encoding.get_word_ids().to_vec(),
+        ))
+    }
+
     fn with_inner(inner: tokenizers::Tokenizer, source: PathBuf) -> Result<Self, ModelError> {
         let pad_id = inner
             .token_to_id("<|endoftext|>")

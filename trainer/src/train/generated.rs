@@ -77,6 +77,21 @@ impl GeneratedSource {
         }
     }
 
+    /// Every instruction an episode can have.
+    pub fn instructions() -> Vec<String> {
+        (0..COLORS.len())
+            .flat_map(|color| (0..CORNERS.len()).map(move |corner| (color, corner)))
+            .map(|(color, corner)| {
+                Episode {
+                    color,
+                    corner,
+                    start: [0.5, 0.5],
+                }
+                .instruction()
+            })
+            .collect()
+    }
+
     /// The next `batch_size` samples of this rank.
     pub fn next_batch(&mut self, batch_size: usize) -> Vec<TrainingSample> {
         (0..batch_size)

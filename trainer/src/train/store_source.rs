@@ -111,6 +111,16 @@ impl SampleSource for StoreSource {
         serde_json::to_value(self.loader.cursor()).expect("a cursor serializes")
     }
 
+    fn instructions(&self) -> anyhow::Result<Vec<String>> {
+        Ok(self
+            .loader
+            .manifest()
+            .tasks
+            .iter()
+            .map(|task| task.instruction.clone())
+            .collect())
+    }
+
     fn restore(&mut self, cursor: &serde_json::Value) -> anyhow::Result<()> {
         let cursor: Cursor = serde_json::from_value(cursor.clone())?;
         self.loader

@@ -400,7 +400,7 @@ fn bf16_training_follows_fp32_and_resumes_exactly() {
 #[test]
 fn the_probe_scores_what_training_scores_and_each_swap_reaches_the_model() {
     use super::probe::{ConditioningProbe, Swap};
-    use super::trainer::batch_builder;
+    use super::trainer::checkpoint_batch_builder;
 
     let config = small_config(2);
     let dir = scratch("probe");
@@ -436,7 +436,7 @@ fn the_probe_scores_what_training_scores_and_each_swap_reaches_the_model() {
     assert_eq!((report.batches, report.samples), (2, 8));
     // The recorded condition is the trained policy's own loss on those samples.
     let policy = trainer.policy.expect_sgwam();
-    let batch = batch_builder(&config, policy)
+    let batch = checkpoint_batch_builder(&checkpoint, &config, policy)
         .unwrap()
         .build(&samples, Device::Cpu)
         .unwrap();
@@ -515,4 +515,85 @@ fn the_probe_scores_what_training_scores_and_each_swap_reaches_the_model() {
     assert!(report.table().contains("| instruction swapped | "));
     assert!(report.table().contains("sampled chunk error"));
     std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn a_tokenizer_trained_on_the_instructions_is_used_and_kept_in_every_checkpoint() {
+    use super::generated::GeneratedSource;
+    use super::trainer::checkpoint_tokenizer;
+    use crate::serving::{PolicyInput, ServedPolicy};
+    use crate::sgwam::config::TokenizerConfig;
+
+    let mut config = small_config(1);
+    config.model.backbone.tokenizer = TokenizerConfig::Bpe { vocab_size: 512 };
+    let dir = scratch("bpe-tokenizer");
+    let mut trainer = Trainer::new(config.clone(), Device::Cpu).unwrap();
+    // The embedding table is the tokenizer's width, not the byte tokenizer's 320.
+    assert_eq!(
+        trainer
+            .policy
+            .expect_sgwam()
+            .backbone
+            .text_config
+            .vocab_size,
+        512
+    );
+    trainer.train_step().unwrap();
+    let url = trainer
+        .save_checkpoint(&CheckpointRoot::local(&dir))
+        .unwrap();
+    let checkpoint = open_checkpoint(&url).unwrap();
+    assert!(checkpoint.has_file(super::trainer::TOKENIZER_FILE));
+    let tokenizer = checkpoint_tokenizer(&checkpoint, &config).unwrap();
+    for instruction in GeneratedSource::instructions() {
+        let ids = tokenizer.encode(&instruction).unwrap();
+        assert_eq!(ids.len(), instruction.split(' ').count(), "{instruction}");
+        assert!(ids.iter().all(|&id| (320..512).contains(&id)), "{ids:?}");
+    }
+    // A resumed run trains the same tokenizer, so its checkpoints agree.
+    let mut resumed = Trainer::new(config.clone(), Device::Cpu).unwrap();
+    resumed.resume(&checkpoint).unwrap();
+    let again = open_checkpoint(
+        &resumed
+            .save_checkpoint(&CheckpointRoot::local(dir.join("again")))
+            .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        std::fs::read(again.file_path(super::trainer::TOKENIZER_FILE).unwrap()).unwrap(),
+        std::fs::read(
+            checkpoint
+                .file_path(super::trainer::TOKENIZER_FILE)
+                .unwrap()
+        )
+        .unwrap()
+    );
+    // Serving reads it.
+    let served = ServedPolicy::load(&url, Device::Cpu, None).unwrap();
+    let sample = default_source(&config, 0, 1)
+        .unwrap()
+        .next_batch(1)
+        .unwrap()
+        .remove(0);
+    let view = |image: &crate::preprocess::RgbImage| sgwam_dataset::RgbImage {
+        height: image.height as u32,
+        width: image.width as u32,
+        data: image.pixels.clone(),
+    };
+    let input = PolicyInput {
+        images: vec![view(&sample.main_image), view(&sample.wrist_image)],
+        instruction: sample.instruction.clone(),
+        state: Vec::new(),
+    };
+    assert_eq!(served.predict(&[input]).unwrap().len(), 1);
+    // A policy folder without the file is refused rather than served with bytes.
+    let err = super::trainer::preset_tokenizer(&config.model, "exported/")
+        .err()
+        .expect("refused");
+    assert!(
+        err.to_string()
+            .contains("exported/ was trained with its own tokenizer"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -23,10 +23,11 @@ use super::store_source::StoreSource;
 use crate::baselines::{BaselineBatchBuilder, BaselinePolicy, PolicyKind};
 use crate::checkpoint::{Checkpoint, CheckpointRoot};
 use crate::optim::{AdamW, LrSchedule, ParamGroup, clip_grad_norm};
-use crate::preprocess::{ImageProcessorConfig, PixelStage, QwenTokenizer, smart_resize};
+use crate::preprocess::{ImageProcessorConfig, PixelStage, QwenTokenizer, bpe, smart_resize};
 use crate::qwen3_5::Qwen3_5Config;
 use crate::qwen3_5::checkpointing::Recompute;
 use crate::sgwam::batch::{BatchBuilder, TrainingSample};
+use crate::sgwam::config::TokenizerConfig;
 use crate::sgwam::policy::{ACTION_EXPERT, DYNAMICS_TOKENS, VLM};
 use crate::sgwam::{Losses, SgWamPolicy};
 
@@ -49,6 +50,14 @@ pub trait SampleSource: Send {
     fn next_batch(&mut self, batch_size: usize) -> anyhow::Result<Vec<TrainingSample>>;
     fn cursor(&self) -> serde_json::Value;
     fn restore(&mut self, cursor: &serde_json::Value) -> anyhow::Result<()>;
+    /// Every instruction the source can yield, which a trained tokenizer learns from
+    /// (`model.backbone.tokenizer: {kind: bpe}`).
+    fn instructions(&self) -> anyhow::Result<Vec<String>> {
+        anyhow::bail!(
+            "this data source does not list its instructions, which \
+             model.backbone.tokenizer: {{kind: bpe}} trains on"
+        )
+    }
 }
 
 impl SampleSource for GeneratedSource {
@@ -64,6 +73,10 @@ impl SampleSource for GeneratedSource {
         self.cursor =
             serde_json::from_value(cursor.clone()).context("restoring the data cursor")?;
         Ok(())
+    }
+
+    fn instructions(&self) -> anyhow::Result<Vec<String>> {
+        Ok(GeneratedSource::instructions())
     }
 }
 
@@ -132,6 +145,8 @@ pub struct Trainer {
     pub phases: Option<PhaseTimer>,
     /// The shape of the last step's batch (for FLOP counts).
     pub last_batch_shape: Option<BatchShape>,
+    /// The `tokenizer.json` trained on the data's instructions, which every checkpoint keeps.
+    trained_tokenizer: Option<String>,
 }
 
 impl Trainer {
@@ -182,8 +197,9 @@ impl Trainer {
                     anyhow::anyhow!("the EMA pathway's {missing:?} have no fp32 master")
                 })?;
         }
-        let builder = ModelBatchBuilder::SgWam(batch_builder(&config, &policy)?);
-        Ok(Self::assemble(
+        let (tokenizer, trained_tokenizer) = training_tokenizer(&config, source.as_ref())?;
+        let builder = ModelBatchBuilder::SgWam(builder_with(tokenizer, &config, &policy));
+        let mut trainer = Self::assemble(
             config,
             device,
             Policy::SgWam(policy),
@@ -191,7 +207,9 @@ impl Trainer {
             source,
             builder,
             sync,
-        ))
+        );
+        trainer.trained_tokenizer = trained_tokenizer;
+        Ok(trainer)
     }
 
     /// [`Self::with_parts`] for a baseline (`model.kind` other than `sgwam`): no EMA pathway,
@@ -252,6 +270,7 @@ impl Trainer {
             last_metrics: None,
             phases: None,
             last_batch_shape: None,
+            trained_tokenizer: None,
         }
     }
 
@@ -442,6 +461,8 @@ impl Trainer {
                 let bytes = std::fs::read(&path)
                     .with_context(|| format!("reading the backbone's {}", path.display()))?;
                 writer.bytes(TOKENIZER_FILE, &bytes)?;
+            } else if let Some(json) = &self.trained_tokenizer {
+                writer.bytes(TOKENIZER_FILE, json.as_bytes())?;
             }
         }
         Ok(writer.commit()?)
@@ -505,14 +526,30 @@ impl Trainer {
     }
 }
 
-/// The batch builder of `policy` under `config`: the pretrained backbone's tokenizer, or the
-/// embedded byte-level one of the small presets.
-pub fn batch_builder(config: &TrainConfig, policy: &SgWamPolicy) -> anyhow::Result<BatchBuilder> {
-    let tokenizer = match &config.model.backbone.pretrained {
-        Some(dir) => QwenTokenizer::from_file(&dir.join(TOKENIZER_FILE))?,
-        None => QwenTokenizer::byte_level(),
-    };
-    Ok(builder_with(tokenizer, config, policy))
+/// The tokenizer a run trains with: the pretrained backbone's, the embedded byte-level one,
+/// or byte-level BPE trained now on `source`'s instructions (with its `tokenizer.json`,
+/// which checkpoints keep). Every rank lists the same instructions, so every rank trains the
+/// same tokenizer.
+pub fn training_tokenizer(
+    config: &TrainConfig,
+    source: &dyn SampleSource,
+) -> anyhow::Result<(QwenTokenizer, Option<String>)> {
+    if let Some(dir) = &config.model.backbone.pretrained {
+        return Ok((QwenTokenizer::from_file(&dir.join(TOKENIZER_FILE))?, None));
+    }
+    Ok(match config.model.backbone.tokenizer {
+        TokenizerConfig::Bytes => (QwenTokenizer::byte_level(), None),
+        TokenizerConfig::Bpe { vocab_size } => {
+            let instructions = source.instructions()?;
+            let (tokenizer, json) = bpe::train_tokenizer(&instructions, vocab_size)?;
+            tracing::info!(
+                instructions = instructions.len(),
+                vocab_size,
+                "trained a byte-level BPE tokenizer on the data's instructions"
+            );
+            (tokenizer, Some(json))
+        }
+    })
 }
 
 /// The batch builder of a checkpoint's policy, with the checkpoint's own tokenizer.
@@ -551,8 +588,23 @@ pub fn checkpoint_tokenizer(
 ) -> anyhow::Result<QwenTokenizer> {
     Ok(match checkpoint_tokenizer_file(checkpoint, config)? {
         Some(path) => QwenTokenizer::from_file(&path)?,
-        None => QwenTokenizer::byte_level(),
+        None => preset_tokenizer(&config.model, &checkpoint.location)?,
     })
+}
+
+/// The tokenizer of a preset backbone whose policy folder holds no `tokenizer.json`: the
+/// byte-level one, unless the policy was trained with its own (then the file is missing).
+pub fn preset_tokenizer(
+    model: &crate::sgwam::SgWamConfig,
+    location: &str,
+) -> anyhow::Result<QwenTokenizer> {
+    match model.backbone.tokenizer {
+        TokenizerConfig::Bytes => Ok(QwenTokenizer::byte_level()),
+        TokenizerConfig::Bpe { .. } => bail!(
+            "{location} was trained with its own tokenizer (model.backbone.tokenizer: bpe) \
+             but holds no {TOKENIZER_FILE}"
+        ),
+    }
 }
 
 /// The `tokenizer.json` of a checkpoint's policy (see [`checkpoint_tokenizer`]); `None` for
