@@ -29,7 +29,7 @@ use crate::train::config::DataConfig;
 use crate::train::model::Policy;
 use crate::train::trainer::{
     ONLINE_FILE, TOKENIZER_FILE, checkpoint_architecture, checkpoint_config, checkpoint_tokenizer,
-    copy_into, preset_tokenizer,
+    NORMALIZER_FILE, copy_into, preset_tokenizer,
 };
 
 /// Camera views per request: the main view, then the wrist view (the order of training).
@@ -268,11 +268,21 @@ impl ServedPolicy {
                 normalization,
                 ..
             } => {
-                let url = store_url.unwrap_or(url.as_str());
-                (
-                    Some(image_size),
-                    Some(store_normalizer(url, normalization, with_state)?),
-                )
+                // The normaliser training used, kept in the checkpoint; `--store` (or a
+                // checkpoint written before checkpoints kept it) reads the store's manifest.
+                let normalizer = match store_url {
+                    None if checkpoint.has_file(NORMALIZER_FILE) => {
+                        serde_json::from_value(checkpoint.json(NORMALIZER_FILE)?).with_context(
+                            || format!("{}: {NORMALIZER_FILE}", checkpoint.location),
+                        )?
+                    }
+                    store => store_normalizer(
+                        store.unwrap_or(url.as_str()),
+                        normalization,
+                        with_state,
+                    )?,
+                };
+                (Some(image_size), Some(normalizer))
             }
             DataConfig::Synthetic { image_size, .. } => (Some(image_size), None),
         };

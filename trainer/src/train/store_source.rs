@@ -111,6 +111,10 @@ impl SampleSource for StoreSource {
         serde_json::to_value(self.loader.cursor()).expect("a cursor serializes")
     }
 
+    fn normalizer(&self) -> Option<sgwam_dataset::Normalizer> {
+        Some(self.loader.normalizer().clone())
+    }
+
     fn instructions(&self) -> anyhow::Result<Vec<String>> {
         Ok(self
             .loader

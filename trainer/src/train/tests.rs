@@ -597,3 +597,69 @@ fn a_tokenizer_trained_on_the_instructions_is_used_and_kept_in_every_checkpoint(
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_checkpoint_maps_its_outputs_to_actions_without_the_training_store() {
+    use crate::serving::{PolicyInput, ServedPolicy};
+    use sgwam_dataset::synth::{SynthConfig, write_synthetic_store};
+
+    let dir = scratch("normalizer");
+    let store = dir.join("store");
+    let store_url = store.to_str().unwrap().to_owned();
+    let synth = SynthConfig {
+        episodes: 2,
+        image_size: 16,
+        threads: 1,
+        ..Default::default()
+    };
+    write_synthetic_store(&store_url, &synth, |_| {}).unwrap();
+    let mut config: TrainConfig = serde_yaml::from_str(
+        &std::fs::read_to_string(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/ladder/state_mlp.yaml"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    config.model.baseline.hidden = 32;
+    config.train.batch_size = 4;
+    config.train.total_steps = 2;
+    config.optim.warmup_steps = 1;
+    if let super::config::DataConfig::Store { url, threads, .. } = &mut config.data {
+        *url = store_url.clone();
+        *threads = 1;
+    }
+    let mut trainer = Trainer::new(config, Device::Cpu).unwrap();
+    trainer.train_step().unwrap();
+    let url = trainer
+        .save_checkpoint(&CheckpointRoot::local(dir.join("run")))
+        .unwrap();
+    assert!(open_checkpoint(&url).unwrap().has_file(super::trainer::NORMALIZER_FILE));
+
+    let sim = sgwam_dataset::sim::TabletopSim::new(
+        sgwam_dataset::sim::SimConfig {
+            image_size: 16,
+            max_steps: 10,
+        },
+        sgwam_dataset::sim::Suite::Spatial.task(0),
+        3,
+    );
+    let observation = sim.observe();
+    let mut state = observation.state.clone();
+    state.extend(sim.privileged_state());
+    let input = PolicyInput {
+        images: vec![observation.main, observation.wrist],
+        instruction: sim.instruction().to_string(),
+        state,
+    };
+    let with_store = ServedPolicy::load(&url, Device::Cpu, Some(&store_url))
+        .unwrap()
+        .predict(std::slice::from_ref(&input))
+        .unwrap();
+    std::fs::remove_dir_all(&store).unwrap();
+    let without = ServedPolicy::load(&url, Device::Cpu, None)
+        .unwrap()
+        .predict(std::slice::from_ref(&input))
+        .unwrap();
+    assert_eq!(without, with_store);
+    let _ = std::fs::remove_dir_all(&dir);
+}

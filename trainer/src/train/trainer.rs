@@ -43,6 +43,9 @@ pub const BACKBONE_CONFIG_FILE: &str = "backbone_config.json";
 /// The pretrained backbone's tokenizer, copied unchanged (absent for the byte-level one of
 /// the small presets, which is embedded).
 pub const TOKENIZER_FILE: &str = "tokenizer.json";
+/// The action (and state) normaliser training used, so that a checkpoint maps its outputs
+/// to actions without the training store.
+pub const NORMALIZER_FILE: &str = "normalizer.json";
 
 /// A source of training samples whose position can be saved and restored exactly. `Send`,
 /// so that it can read ahead on the prefetch thread ([`super::prefetch`]).
@@ -52,6 +55,10 @@ pub trait SampleSource: Send {
     fn restore(&mut self, cursor: &serde_json::Value) -> anyhow::Result<()>;
     /// Every instruction the source can yield, which a trained tokenizer learns from
     /// (`model.backbone.tokenizer: {kind: bpe}`).
+    /// The normaliser the source's actions (and states) were mapped with, if any.
+    fn normalizer(&self) -> Option<sgwam_dataset::Normalizer> {
+        None
+    }
     fn instructions(&self) -> anyhow::Result<Vec<String>> {
         anyhow::bail!(
             "this data source does not list its instructions, which \
@@ -147,6 +154,8 @@ pub struct Trainer {
     pub last_batch_shape: Option<BatchShape>,
     /// The `tokenizer.json` trained on the data's instructions, which every checkpoint keeps.
     trained_tokenizer: Option<String>,
+    /// The data's normaliser, which every checkpoint keeps.
+    normalizer: Option<sgwam_dataset::Normalizer>,
 }
 
 impl Trainer {
@@ -251,6 +260,7 @@ impl Trainer {
         builder: ModelBatchBuilder,
         sync: Box<dyn GradientSync>,
     ) -> Self {
+        let normalizer = source.normalizer();
         let data = DataPipeline::new(
             source,
             builder,
@@ -271,6 +281,7 @@ impl Trainer {
             phases: None,
             last_batch_shape: None,
             trained_tokenizer: None,
+            normalizer,
         }
     }
 
@@ -454,6 +465,9 @@ impl Trainer {
         writer.tensors(OPTIMIZER_FILE, &self.optimizer.state_tensors())?;
         writer.json(STATE_FILE, &self.state())?;
         writer.json(CONFIG_FILE, &self.config)?;
+        if let Some(normalizer) = &self.normalizer {
+            writer.json(NORMALIZER_FILE, normalizer)?;
+        }
         if let Policy::SgWam(policy) = &self.policy {
             writer.json(BACKBONE_CONFIG_FILE, &policy.backbone)?;
             if let Some(dir) = &self.config.model.backbone.pretrained {
