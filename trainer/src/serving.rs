@@ -28,8 +28,8 @@ use crate::train::TrainConfig;
 use crate::train::config::DataConfig;
 use crate::train::model::Policy;
 use crate::train::trainer::{
-    ONLINE_FILE, TOKENIZER_FILE, checkpoint_architecture, checkpoint_config, checkpoint_tokenizer,
-    NORMALIZER_FILE, copy_into, preset_tokenizer,
+    NORMALIZER_FILE, ONLINE_FILE, TOKENIZER_FILE, checkpoint_architecture, checkpoint_config,
+    checkpoint_tokenizer, copy_into, preset_tokenizer,
 };
 
 /// Camera views per request: the main view, then the wrist view (the order of training).
@@ -271,16 +271,13 @@ impl ServedPolicy {
                 // The normaliser training used, kept in the checkpoint; `--store` (or a
                 // checkpoint written before checkpoints kept it) reads the store's manifest.
                 let normalizer = match store_url {
-                    None if checkpoint.has_file(NORMALIZER_FILE) => {
-                        serde_json::from_value(checkpoint.json(NORMALIZER_FILE)?).with_context(
-                            || format!("{}: {NORMALIZER_FILE}", checkpoint.location),
-                        )?
+                    None if checkpoint.has_file(NORMALIZER_FILE) => serde_json::from_value(
+                        checkpoint.json(NORMALIZER_FILE)?,
+                    )
+                    .with_context(|| format!("{}: {NORMALIZER_FILE}", checkpoint.location))?,
+                    store => {
+                        store_normalizer(store.unwrap_or(url.as_str()), normalization, with_state)?
                     }
-                    store => store_normalizer(
-                        store.unwrap_or(url.as_str()),
-                        normalization,
-                        with_state,
-                    )?,
                 };
                 (Some(image_size), Some(normalizer))
             }

@@ -83,10 +83,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let checkpoints = CheckpointRoot::open(out)?.child("checkpoints");
 
     let mut trainer = build_trainer(&args, &config, device)?;
+    let mut resumed_at = None;
     if args.resume
         && let Some(checkpoint) = checkpoints.latest_valid()?
     {
         trainer.resume(&checkpoint)?;
+        resumed_at = Some(trainer.step());
         println!(
             "resumed from {} (step {})",
             checkpoint.location, checkpoint.step
@@ -126,7 +128,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         0 => format!("{out}/metrics.jsonl"),
         rank => format!("{out}/metrics-rank{rank}.jsonl"),
     };
-    let mut sink = JsonlSink::open_url(&metrics_file)?;
+    let mut sink = JsonlSink::open_url(&metrics_file, resumed_at)?;
     trainer.run(
         &mut sink,
         Some(&checkpoints),

@@ -85,12 +85,18 @@ struct Upload {
 
 impl JsonlSink {
     /// Appends to the local file `path` (created with its directory). A last line cut short
-    /// (a run killed mid-write) is dropped first, so the lines appended stay whole.
-    pub fn create(path: &Path) -> anyhow::Result<Self> {
+    /// (a run killed mid-write) is dropped first, so the lines appended stay whole; a run
+    /// resumed at step `resumed_at` also drops the rows of later steps, which it trains again.
+    pub fn create(path: &Path, resumed_at: Option<u64>) -> anyhow::Result<Self> {
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent)?;
         }
         drop_partial_last_line(path).with_context(|| format!("repairing {}", path.display()))?;
+        if let Some(step) = resumed_at {
+            drop_rows_after(path, step).with_context(|| {
+                format!("dropping the rows after step {step} of {}", path.display())
+            })?;
+        }
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -103,10 +109,10 @@ impl JsonlSink {
     }
 
     /// Appends to the file at `url`: a local path, `file://`, or an object on an object store
-    /// (its earlier lines are kept, so a resumed run continues the file).
-    pub fn open_url(url: &str) -> anyhow::Result<Self> {
+    /// (its earlier lines are kept, so a resumed run continues the file; see [`Self::create`]).
+    pub fn open_url(url: &str, resumed_at: Option<u64>) -> anyhow::Result<Self> {
         if let Some(path) = local_path(url) {
-            return Self::create(&path);
+            return Self::create(&path, resumed_at);
         }
         let (parent, name) = url
             .rsplit_once('/')
@@ -118,7 +124,7 @@ impl JsonlSink {
         if store.exists(name)? {
             store.get_to_file(name, &local)?;
         }
-        let mut sink = Self::create(&local)?;
+        let mut sink = Self::create(&local, resumed_at)?;
         sink.upload = Some(Upload {
             store,
             name: name.to_string(),
@@ -144,6 +150,30 @@ fn drop_partial_last_line(path: &Path) -> std::io::Result<()> {
         .write(true)
         .open(path)?
         .set_len(whole as u64)
+}
+
+/// Rewrites `path` without the rows whose `step` is past `step`; other lines stay.
+fn drop_rows_after(path: &Path, step: u64) -> std::io::Result<()> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(text) => text,
+        Err(err) if err.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(err) => return Err(err),
+    };
+    let later = |line: &str| {
+        serde_json::from_str::<serde_json::Value>(line)
+            .ok()
+            .and_then(|row| row["step"].as_u64())
+            .is_some_and(|s| s > step)
+    };
+    let kept: String = text
+        .lines()
+        .filter(|line| !later(line))
+        .flat_map(|line| [line, "\n"])
+        .collect();
+    if kept.len() == text.len() {
+        return Ok(());
+    }
+    std::fs::write(path, kept)
 }
 
 impl MetricsSink for JsonlSink {
@@ -206,7 +236,7 @@ mod tests {
         let path = dir.join("metrics.jsonl");
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(&path, "{\"step\":1}\n{\"step\":2,\"loss").unwrap();
-        let mut sink = JsonlSink::create(&path).unwrap();
+        let mut sink = JsonlSink::create(&path, None).unwrap();
         sink.record(&StepMetrics {
             step: 2,
             loss_act: 0.5,
@@ -235,6 +265,31 @@ mod tests {
         drop_partial_last_line(&path).unwrap();
         assert_eq!(std::fs::read_to_string(&path).unwrap(), text);
         drop_partial_last_line(&dir.join("missing.jsonl")).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// Steps between the checkpoint a run resumes from and the kill are trained again; their
+    /// first rows go, so every step has one row.
+    #[test]
+    fn a_resumed_run_drops_the_rows_it_trains_again() {
+        let dir = std::env::temp_dir().join(format!("sgwam-jsonl-resume-{}", std::process::id()));
+        let path = dir.join("metrics.jsonl");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(
+            &path,
+            "{\"step\":1}\n{\"step\":2}\n{\"step\":3}\n{\"step\":4}\n",
+        )
+        .unwrap();
+        JsonlSink::create(&path, Some(2)).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            "{\"step\":1}\n{\"step\":2}\n"
+        );
+        JsonlSink::create(&path, None).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            "{\"step\":1}\n{\"step\":2}\n"
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 }

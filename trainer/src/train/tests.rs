@@ -615,7 +615,8 @@ fn a_checkpoint_maps_its_outputs_to_actions_without_the_training_store() {
     write_synthetic_store(&store_url, &synth, |_| {}).unwrap();
     let mut config: TrainConfig = serde_yaml::from_str(
         &std::fs::read_to_string(
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/ladder/state_mlp.yaml"),
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../examples/ladder/state_mlp.yaml"),
         )
         .unwrap(),
     )
@@ -633,7 +634,11 @@ fn a_checkpoint_maps_its_outputs_to_actions_without_the_training_store() {
     let url = trainer
         .save_checkpoint(&CheckpointRoot::local(dir.join("run")))
         .unwrap();
-    assert!(open_checkpoint(&url).unwrap().has_file(super::trainer::NORMALIZER_FILE));
+    assert!(
+        open_checkpoint(&url)
+            .unwrap()
+            .has_file(super::trainer::NORMALIZER_FILE)
+    );
 
     let sim = sgwam_dataset::sim::TabletopSim::new(
         sgwam_dataset::sim::SimConfig {
