@@ -47,13 +47,7 @@ impl QwenTokenizer {
     /// The tokens of `text` and the pre-token (word) each belongs to; special tokens have
     /// none.
     pub fn pre_tokenized(&self, text: &str) -> Result<(Vec<String>, Vec<Option<u32>>), ModelError> {
-        let encoding = self
-            .inner
-            .encode(text, true)
-            .map_err(|err| ModelError::Tokenizer {
-                path: self.source.clone(),
-                message: err.to_string(),
-            })?;
+        let encoding = self.encoding(text)?;
         Ok((
             encoding.get_tokens().to_vec(),
             encoding.get_word_ids().to_vec(),
@@ -77,14 +71,17 @@ impl QwenTokenizer {
     /// Token ids of `text`, special tokens recognised, with whatever post-processing the
     /// tokenizer file declares (none for Qwen: no BOS).
     pub fn encode(&self, text: &str) -> Result<Vec<i64>, ModelError> {
-        let encoding = self
-            .inner
+        let encoding = self.encoding(text)?;
+        Ok(encoding.get_ids().iter().map(|&id| id as i64).collect())
+    }
+
+    fn encoding(&self, text: &str) -> Result<tokenizers::Encoding, ModelError> {
+        self.inner
             .encode(text, true)
             .map_err(|err| ModelError::Tokenizer {
                 path: self.source.clone(),
                 message: err.to_string(),
-            })?;
-        Ok(encoding.get_ids().iter().map(|&id| id as i64).collect())
+            })
     }
 
     /// The id of a (special) token, if the vocabulary has it.
