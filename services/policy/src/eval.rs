@@ -349,10 +349,9 @@ fn run_lockstep(
         max_steps: config.max_steps,
     };
     let mut envs: Vec<Episode> = parallel_map(group.to_vec(), |planned| {
-        Episode::new(sim_config, planned, planned.seed(config), config)
+        Episode::new(sim_config, planned, config)
     });
-    let with_expert = matches!(actor, Actor::ScriptedExpert);
-    if with_expert {
+    if matches!(actor, Actor::ScriptedExpert) {
         for env in &mut envs {
             env.expert = Some(ScriptedExpert::new(derive_seed(&[env.seed, 0xE4E4])));
         }
@@ -476,7 +475,8 @@ struct Episode {
 }
 
 impl Episode {
-    fn new(sim_config: SimConfig, planned: Planned, seed: u64, config: &EvalConfig) -> Self {
+    fn new(sim_config: SimConfig, planned: Planned, config: &EvalConfig) -> Self {
+        let seed = planned.seed(config);
         let mut sim = TabletopSim::new(sim_config, planned.suite.task(planned.task_id), seed);
         let perturbation = planned.perturbation;
         let observation = perturbation.map(|p| p.prepare(&mut sim, seed));
