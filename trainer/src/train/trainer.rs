@@ -59,6 +59,7 @@ pub trait SampleSource: Send {
     fn normalizer(&self) -> Option<sgwam_dataset::Normalizer> {
         None
     }
+
     fn instructions(&self) -> anyhow::Result<Vec<String>> {
         anyhow::bail!(
             "this data source does not list its instructions, which \
