@@ -1,6 +1,7 @@
 //! Command-line interface of `sgwam-trainer`.
 
 mod bench;
+mod delta_rule_bench;
 mod export;
 mod forward;
 mod predict;
@@ -37,6 +38,8 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Frames per second of the VGGT teacher (random weights) and of a teacher-cache build.
     TeacherBench(teacher_bench::TeacherBenchArgs),
+    /// The gated delta rule as one chunk against 64-token chunks, forward and backward.
+    DeltaRuleBench(delta_rule_bench::DeltaRuleBenchArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -48,6 +51,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Probe(args) => probe::run(args),
         Command::Bench(args) => bench::run(args),
         Command::TeacherBench(args) => teacher_bench::run(args),
+        Command::DeltaRuleBench(args) => delta_rule_bench::run(args),
     }
 }
 

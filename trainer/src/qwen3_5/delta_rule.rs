@@ -7,7 +7,7 @@
 //! [`chunked_gated_delta_rule`] is what the model runs: it processes chunks of 64 tokens with
 //! matrix products (a WY/UT transform solved by a unit-triangular solve) and carries the state
 //! only between chunks. A sequence of at most [`SINGLE_CHUNK_MAX`] tokens is one chunk
-//! ([`chunk_size_for`]): the same function, with no state at all. [`recurrent_gated_delta_rule`]
+//! on a GPU ([`chunk_size_for`]): the same function, with no state at all. [`recurrent_gated_delta_rule`]
 //! is the token-by-token definition above, kept as the test oracle for the chunked form.
 
 use tch::{Kind, Tensor};
@@ -18,19 +18,27 @@ pub const CHUNK_SIZE: i64 = 64;
 /// The longest sequence, padded to a multiple of [`CHUNK_SIZE`], run as a single chunk.
 pub const SINGLE_CHUNK_MAX: i64 = 256;
 
-/// The chunk length for `seq_len` tokens: the whole sequence padded to a multiple of
-/// [`CHUNK_SIZE`] when that is at most [`SINGLE_CHUNK_MAX`], else [`CHUNK_SIZE`].
+/// The whole sequence as one chunk: `seq_len` padded to a multiple of [`CHUNK_SIZE`], when
+/// that is at most [`SINGLE_CHUNK_MAX`].
 ///
 /// In one chunk the state stays zero, so every term that carries it vanishes, among them the
 /// only ones that scale by `exp(c_i)` of the cumulative decay from the start (which underflows
 /// over a long chunk). What is left, `q kᵀ` and the UT system masked by `exp(c_i − c_j) ≤ 1`,
 /// is the 64-token chunk's computation in a few larger products instead of a loop over chunks.
-pub fn chunk_size_for(seq_len: i64) -> i64 {
-    let padded = (seq_len + CHUNK_SIZE - 1) / CHUNK_SIZE * CHUNK_SIZE;
-    if padded <= SINGLE_CHUNK_MAX {
-        padded.max(CHUNK_SIZE)
-    } else {
-        CHUNK_SIZE
+pub fn single_chunk_size(seq_len: i64) -> Option<i64> {
+    let padded = ((seq_len + CHUNK_SIZE - 1) / CHUNK_SIZE * CHUNK_SIZE).max(CHUNK_SIZE);
+    (padded <= SINGLE_CHUNK_MAX).then_some(padded)
+}
+
+/// The chunk length the layer runs `seq_len` tokens with on `device`: one chunk on a GPU,
+/// where a step of the small models is bound by kernel launches and one chunk launches the
+/// fewest; [`CHUNK_SIZE`] on a CPU, where the step is bound by arithmetic and a longer
+/// chunk's extra work (products quadratic and a solve cubic in its length) makes it slower
+/// (`sgwam-trainer delta-rule-bench`, docs/measurements.md).
+pub fn chunk_size_for(seq_len: i64, device: tch::Device) -> i64 {
+    match single_chunk_size(seq_len) {
+        Some(size) if device.is_cuda() => size,
+        _ => CHUNK_SIZE,
     }
 }
 
@@ -191,7 +199,7 @@ mod tests {
             (64, 64),
             (70, 64),
             (130, 64),
-            // One chunk of a whole sequence, as chunk_size_for picks up to 256 tokens.
+            // One chunk of a whole sequence, as a GPU runs up to 256 tokens.
             (13, 16),
             (200, 256),
             (256, 256),
@@ -257,12 +265,16 @@ mod tests {
     }
 
     #[test]
-    fn short_sequences_are_one_chunk() {
-        assert_eq!(chunk_size_for(1), 64);
-        assert_eq!(chunk_size_for(64), 64);
-        assert_eq!(chunk_size_for(65), 128);
-        assert_eq!(chunk_size_for(256), 256);
-        assert_eq!(chunk_size_for(257), CHUNK_SIZE);
+    fn short_sequences_are_one_chunk_on_a_gpu() {
+        let gpu = tch::Device::Cuda(0);
+        assert_eq!(chunk_size_for(1, gpu), 64);
+        assert_eq!(chunk_size_for(64, gpu), 64);
+        assert_eq!(chunk_size_for(65, gpu), 128);
+        assert_eq!(chunk_size_for(256, gpu), 256);
+        assert_eq!(chunk_size_for(257, gpu), CHUNK_SIZE);
+        assert_eq!(chunk_size_for(200, tch::Device::Cpu), CHUNK_SIZE);
+        assert_eq!(single_chunk_size(200), Some(256));
+        assert_eq!(single_chunk_size(300), None);
     }
 
     /// One chunk and chunks of 64 are the same function, gradients included.
@@ -285,7 +297,7 @@ mod tests {
             let grads: Vec<Tensor> = leaves.iter().map(Tensor::grad).collect();
             (out.detach(), grads)
         };
-        let (one, one_grads) = run(chunk_size_for(150));
+        let (one, one_grads) = run(single_chunk_size(150).unwrap());
         let (many, many_grads) = run(CHUNK_SIZE);
         assert!(max_abs_diff(&one, &many) < 1e-5);
         for (name, (a, b)) in ["q", "k", "v", "g", "beta"]

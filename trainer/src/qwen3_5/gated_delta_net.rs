@@ -147,7 +147,7 @@ impl GatedDeltaNet {
                 g: &g,
                 beta: &beta,
             },
-            chunk_size_for(seq_len),
+            chunk_size_for(seq_len, query.device()),
         );
         let normed = self.norm.forward(
             &core.reshape([-1, self.head_v_dim]),

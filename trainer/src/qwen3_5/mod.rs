@@ -6,6 +6,7 @@ pub mod checkpointing;
 pub mod config;
 pub mod decoder;
 pub mod delta_rule;
+pub mod delta_rule_bench;
 pub mod gated_delta_net;
 pub mod mlp;
 pub mod model;
