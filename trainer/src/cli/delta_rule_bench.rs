@@ -2,11 +2,10 @@
 //! (what a GPU runs up to 256 tokens) against 64-token chunks, per sequence length, with the
 //! largest difference between the two results.
 
-use clap::{Args, ValueEnum};
+use clap::Args;
 use sgwam_trainer::qwen3_5::delta_rule_bench::{DeltaRuleShape, compare_chunk_sizes};
-use tch::Kind;
 
-use super::parse_device;
+use super::{Dtype, parse_device};
 
 #[derive(Debug, Args)]
 pub struct DeltaRuleBenchArgs {
@@ -33,18 +32,9 @@ pub struct DeltaRuleBenchArgs {
     iterations: u32,
 }
 
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum Dtype {
-    F32,
-    Bf16,
-}
-
 pub fn run(args: DeltaRuleBenchArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
-    let kind = match args.dtype {
-        Dtype::F32 => Kind::Float,
-        Dtype::Bf16 => Kind::BFloat16,
-    };
+    let kind = args.dtype.kind();
     println!(
         "gated delta rule, forward + backward, {:?} {:?}, batch {}, {} heads, d_k {}, d_v {}",
         device, kind, args.batch, args.heads, args.key_dim, args.value_dim

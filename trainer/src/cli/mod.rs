@@ -55,6 +55,22 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
+/// A bench's `--dtype`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum Dtype {
+    F32,
+    Bf16,
+}
+
+impl Dtype {
+    pub fn kind(self) -> tch::Kind {
+        match self {
+            Self::F32 => tch::Kind::Float,
+            Self::Bf16 => tch::Kind::BFloat16,
+        }
+    }
+}
+
 /// The `--device` flag's value as a device.
 pub fn parse_device(name: &str) -> anyhow::Result<tch::Device> {
     sgwam_trainer::parse_device(name).map_err(anyhow::Error::msg)

@@ -6,14 +6,14 @@
 use std::time::Instant;
 
 use anyhow::Context;
-use clap::{Args, ValueEnum};
+use clap::Args;
 use sgwam_dataset::synth::{SynthConfig, write_synthetic_store};
 use sgwam_trainer::vggt::bench::bench_teacher;
 use sgwam_trainer::vggt::cache_builder::{CacheBuildOptions, TeacherIdentity, build_teacher_cache};
 use sgwam_trainer::vggt::{VggtConfig, VggtTeacher};
-use tch::{Device, Kind};
+use tch::Device;
 
-use super::parse_device;
+use super::{Dtype, parse_device};
 
 #[derive(Debug, Args)]
 pub struct TeacherBenchArgs {
@@ -47,18 +47,9 @@ pub struct TeacherBenchArgs {
     work_dir: Option<std::path::PathBuf>,
 }
 
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum Dtype {
-    F32,
-    Bf16,
-}
-
 pub fn run(args: TeacherBenchArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
-    let kind = match args.dtype {
-        Dtype::F32 => Kind::Float,
-        Dtype::Bf16 => Kind::BFloat16,
-    };
+    let kind = args.dtype.kind();
     let config = VggtConfig::preset(&args.preset)?;
     tch::manual_seed(0);
     let started = Instant::now();
