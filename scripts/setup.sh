@@ -4,7 +4,8 @@
 # 1. Creates the project's own Python environment in .venv with the exact libtorch the
 #    Rust crates link (torch 2.11.0, the release tch 0.24.0 is built for) and the Python
 #    packages the parity tests use (transformers is the Qwen3.5 reference).
-# 2. Builds the workspace (debug profile, all targets) so the demo and tests start at once.
+# 2. Builds the workspace's binaries (debug profile), what the demo and every command run;
+#    the test command builds the tests themselves.
 #
 # Idempotent: a second run only checks versions and rebuilds what changed.
 set -euo pipefail
@@ -34,5 +35,5 @@ if [ -n "$nccl_lib" ] && [ -e "$nccl_lib" ]; then
 fi
 echo "setup: .venv ready (torch $torch_version at $torch_dir)"
 
-cargo build --workspace --all-targets
-echo "setup: workspace built"
+cargo build --workspace --bins
+echo "setup: binaries built"
