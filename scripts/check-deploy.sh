@@ -8,7 +8,7 @@
 #   4. proves that a broken manifest fails: the same check on a copy with an injected typo and
 #      an injected wrong type must fail.
 # The config the manifests pass to the binaries is checked by the Rust test
-# tests/tests/k8s_manifests.rs, which renders through `render` below.
+# tests/tests/integration/k8s_manifests.rs, which renders through `render` below.
 #
 #   scripts/check-deploy.sh              # the check (scripts/test.sh runs it)
 #   scripts/check-deploy.sh render DIR   # print one kustomization rendered (for the tests)

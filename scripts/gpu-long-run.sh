@@ -17,7 +17,7 @@
 #    scale of EVAL_NOISES (default 0).
 # Everything is packed as PACK_TO/trained.tar.gz after training, replaced by
 # PACK_TO/long.tar.gz at the end, so a call cut short still returns its training.
-# DEVICE (cuda) picks the device; the toy settings in tests/tests/gpu_long_run_script.rs run it
+# DEVICE (cuda) picks the device; the toy settings in tests/tests/integration/gpu_long_run_script.rs run it
 # on CPU.
 set -uo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)

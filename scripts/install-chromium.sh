@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Makes Debian's chromium available for the dashboard's headless-browser test
-# (tests/tests/dashboard_browser.rs). Installs it with apt-get only when /usr/bin/chromium is
+# (services/coordinator/tests/integration/dashboard_browser.rs). Installs it with apt-get only when /usr/bin/chromium is
 # missing, so a machine that has it pays nothing. Needs root to install; without root it says
 # so and leaves the test to report the missing browser.
 set -euo pipefail

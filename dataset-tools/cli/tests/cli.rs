@@ -1,6 +1,6 @@
 //! The `sgwam-dataset` binary: synth, inspect, stats and validate on a real store.
 
-#[path = "../../tests/common/mod.rs"]
+#[path = "../../tests/integration/common/mod.rs"]
 mod common;
 
 use std::process::Command;

@@ -2,7 +2,7 @@
 //! cancelled): every `--json` document parses and says what the coordinator holds, `wait` and
 //! `sweep wait` exit with the outcome's status (cancelled, timed out), the old `--addr` and
 //! `status` names still work, and a closed standard output ends the command quietly with
-//! status 0. The succeeded status is checked on a real cluster (tests/tests/cluster.rs).
+//! status 0. The succeeded status is checked on a real cluster (tests/tests/integration/cluster.rs).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};

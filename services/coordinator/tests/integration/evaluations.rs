@@ -4,12 +4,10 @@
 //! evaluation fails the job with its message and is not restarted; rank 0 cannot succeed
 //! without reporting the evaluation; a report that does not answer the spec is refused.
 
-mod support;
-
+use crate::support::*;
 use sgwam_coordinator::server::start;
 use sgwam_proto::v1::sweep_service_client::SweepServiceClient;
 use sgwam_proto::v1::*;
-use support::*;
 use tonic::Code;
 
 fn evaluation() -> EvaluationSpec {

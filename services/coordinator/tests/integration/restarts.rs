@@ -4,17 +4,15 @@
 //! one before it; a peer-lost report waits for its cause; a restarted coordinator recovers
 //! running jobs from the store; a store outage answers Unavailable and corrupts nothing.
 
-mod support;
-
 use std::sync::Arc;
 use std::time::Duration;
 
+use crate::support::*;
 use sgwam_coordinator::config::CoordinatorConfig;
 use sgwam_coordinator::server::{RunningCoordinator, start, start_with_store};
 use sgwam_coordinator::store::faulty::FaultyStore;
 use sgwam_coordinator::store::{JobStore, SqlJobStore};
 use sgwam_proto::v1::*;
-use support::*;
 use tonic::Code;
 
 /// A gang member: the fake worker and its assignment.

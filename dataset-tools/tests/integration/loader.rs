@@ -1,11 +1,9 @@
 //! The loader against stores with known content: chunks, masks, future frames, sharding,
 //! determinism, resume, normalization, orientation and augmentation rules.
 
-mod common;
-
 use std::collections::HashSet;
 
-use common::*;
+use crate::common::*;
 use sgwam_dataset::{
     AugmentationConfig, Cursor, ImageOrientation, ImageSize, Loader, LoaderConfig, Normalization,
     Sample,

@@ -111,9 +111,11 @@ pub fn python_fixtures(script: &str, name: &str) -> PathBuf {
 
 /// [`python_fixtures`] with extra arguments after the output directory.
 pub fn python_fixtures_with(script: &str, name: &str, extra: &[&str]) -> PathBuf {
+    // The workspace root: this module also serves the command's tests, one folder deeper.
     let workspace = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
+        .ancestors()
+        .find(|dir| dir.join("tests/python").is_dir())
+        .expect("tests/python above the crate")
         .to_owned();
     let python = std::env::var("SGWAM_PYTHON")
         .map(PathBuf::from)

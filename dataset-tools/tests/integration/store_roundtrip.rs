@@ -1,9 +1,7 @@
 //! The store format end to end: write, read back frame by frame, bounded shards, atomic
 //! publishing, and damage detection.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use sgwam_dataset::store::{Frame, StoreWriter};
 use sgwam_dataset::{DatasetError, ImageCodec, ImageSize, StoreReader, validate_store};
 

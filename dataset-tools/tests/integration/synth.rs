@@ -2,9 +2,7 @@
 //! and replaying the stored actions reproduces the stored frames (the actions determine the
 //! future, which is what the world predictor learns).
 
-mod common;
-
-use common::temp_path;
+use crate::common::temp_path;
 use sgwam_dataset::sim::{SimConfig, Suite, TabletopSim};
 use sgwam_dataset::synth::{
     SynthConfig, SyntheticEpisode, generate_episode, write_synthetic_store,

@@ -11,12 +11,11 @@
 //! The number of inputs is printed (`cargo nextest run --no-capture` shows it); PROPTEST_CASES
 //! scales every test.
 
-mod support;
-
 use std::collections::HashMap;
 use std::str::FromStr;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use crate::support::*;
 use bytes::{Buf, BufMut};
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
@@ -24,7 +23,6 @@ use proptest::test_runner::{Config, TestRunner};
 use sgwam_coordinator::server::{RunningCoordinator, start};
 use sgwam_coordinator::validate::validate_job_spec;
 use sgwam_proto::v1::*;
-use support::*;
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 use tonic::{Code, Status};
 
@@ -806,7 +804,7 @@ fn arbitrary_bytes_to_every_rpc_are_refused_cleanly() {
     let mut harness = harness();
     let channel = {
         let _entered = harness.runtime.enter();
-        support::channel(harness.running.grpc_addr)
+        crate::support::channel(harness.running.grpc_addr)
     };
     let inputs = AtomicU64::new(0);
     let codes = std::sync::Mutex::new(std::collections::BTreeMap::<String, u64>::new());
@@ -919,7 +917,7 @@ fn oversized_messages_and_wrong_tokens_are_refused() {
     // Wrong or missing tokens, on every RPC, with fuzzed token text.
     let channel = {
         let _entered = harness.runtime.enter();
-        support::channel(harness.running.grpc_addr)
+        crate::support::channel(harness.running.grpc_addr)
     };
     let inputs = AtomicU64::new(0);
     let tokens = prop::option::of(text().prop_filter("not the token", |t| t != TOKEN));

@@ -1,9 +1,7 @@
 //! LIBERO HDF5 import against fixtures written by h5py in the public files' layouts.
 #![cfg(feature = "import-libero")]
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use sgwam_dataset::import::libero::{LiberoImportConfig, import_libero};
 use sgwam_dataset::{DatasetError, ImageOrientation, ImageSize, StoreReader};
 

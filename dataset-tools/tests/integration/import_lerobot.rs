@@ -1,9 +1,7 @@
 //! LeRobot import against v2.1 and v3.0 fixtures written by pyarrow in LeRobot's layouts.
 #![cfg(feature = "import-lerobot")]
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use sgwam_dataset::import::lerobot::{LeRobotImportConfig, import_lerobot};
 use sgwam_dataset::{DatasetError, ImageOrientation, ImageSize, Manifest, StoreReader};
 
