@@ -5,5 +5,5 @@
 # prints where the loss curves and checkpoints are.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-scripts/setup.sh
+scripts/setup.sh demo
 exec target/debug/sgwam demo "$@"

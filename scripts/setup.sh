@@ -4,12 +4,22 @@
 # 1. Creates the project's own Python environment in .venv with the exact libtorch the
 #    Rust crates link (torch 2.11.0, the release tch 0.24.0 is built for) and the Python
 #    packages the parity tests use (transformers is the Qwen3.5 reference).
-# 2. Builds the workspace's binaries (debug profile), what the demo and every command run;
-#    the test command builds the tests themselves.
+# 2. Installs Debian's libhdf5 when it is missing (the LIBERO importer is in the default
+#    build; scripts/importer-deps.sh, root).
+# 3. Builds the workspace's binaries (debug profile), what every command runs; the test
+#    command builds the tests themselves. `scripts/setup.sh demo` builds only the four the
+#    demo runs (sgwam, sgwam-coordinator, sgwam-worker, sgwam-dataset), without the cloud
+#    object stores' HTTP stack that the test build links.
 #
 # Idempotent: a second run only checks versions and rebuilds what changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+scope=${1:-all}
+case "$scope" in
+  all) build=(--workspace --bins) ;;
+  demo) build=(-p sgwam-cli -p sgwam-coordinator -p sgwam-worker -p sgwam-dataset-cli) ;;
+  *) echo "setup: unknown build '$scope' (all or demo)" >&2; exit 2 ;;
+esac
 
 PYTHON=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
@@ -35,5 +45,6 @@ if [ -n "$nccl_lib" ] && [ -e "$nccl_lib" ]; then
 fi
 echo "setup: .venv ready (torch $torch_version at $torch_dir)"
 
-cargo build --workspace --bins
-echo "setup: binaries built"
+scripts/importer-deps.sh hdf5
+cargo build "${build[@]}"
+echo "setup: binaries built ($scope)"

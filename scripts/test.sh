@@ -19,9 +19,10 @@ scripts/check-deploy.sh
 # The cluster tests spawn the real binaries: build them all first.
 cargo build --workspace --bins
 scripts/with-postgres.sh cargo nextest run --workspace --no-fail-fast
-# The importers link Debian's libhdf5 and FFmpeg: their features are tested on their own.
+# LIBERO's importer is in the default build (the run above tests it); LeRobot's parquet and
+# video features link FFmpeg and are tested on their own.
 scripts/importer-deps.sh
-cargo nextest run -p sgwam-dataset --features import-libero,import-lerobot-video --no-fail-fast
+cargo nextest run -p sgwam-dataset --features import-lerobot-video --no-fail-fast -E 'test(/lerobot/)'
 # The PyTorch reference of the GPU benchmark, on its tiny config.
 .venv/bin/python bench/pytorch_reference/test_sgwam_step.py
 # The LIBERO client against a fake PolicyService (LIBERO itself is not installed here).

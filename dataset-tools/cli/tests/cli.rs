@@ -1,11 +1,12 @@
-//! The `sgwam-dataset` binary: synth, inspect, stats and validate on a real store.
+//! The `sgwam-dataset` binary: synth, inspect, stats and validate on a real store, and the
+//! LIBERO import of its default build.
 
 #[path = "../../tests/integration/common/mod.rs"]
 mod common;
 
 use std::process::Command;
 
-use common::temp_path;
+use common::{python_fixtures, temp_path};
 
 fn cli(args: &[&str]) -> (bool, String) {
     let output = Command::new(env!("CARGO_BIN_EXE_sgwam-dataset"))
@@ -196,4 +197,21 @@ fn teacher_init_and_teacher_cache_build_resume_and_replace_a_cache() {
 
     let (ok, text) = build(&root.join("no-teacher"), &[]);
     assert!(!ok && text.contains("no-teacher"), "{text}");
+}
+
+/// The default build imports LIBERO's HDF5 (Debian's libhdf5, installed by the set-up): a
+/// file written by h5py in the public layout becomes a store that validates.
+#[test]
+fn the_default_build_imports_libero_hdf5() {
+    let fixtures = python_fixtures("make_libero_hdf5.py", "cli-libero-fixtures");
+    let store = temp_path("cli-libero-store");
+    let url = store.to_str().unwrap();
+    let input = fixtures.join("original");
+    let (ok, text) = cli(&["import-libero", input.to_str().unwrap(), "--out", url]);
+    assert!(ok, "{text}");
+    assert!(text.contains("2 episodes, 10 frames, 1 tasks"), "{text}");
+    let (ok, text) = cli(&["validate", url]);
+    assert!(ok, "{text}");
+    let (ok, text) = cli(&["inspect", url]);
+    assert!(ok && text.contains("turn on the stove"), "{text}");
 }
