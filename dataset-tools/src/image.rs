@@ -124,32 +124,34 @@ impl RgbImage {
         if size == self.size() {
             return self.clone();
         }
+        use fast_image_resize::images::{TypedImage, TypedImageRef};
+        use fast_image_resize::pixels::U8x3;
         thread_local! {
             static RESIZER: std::cell::RefCell<fast_image_resize::Resizer> =
                 std::cell::RefCell::new(fast_image_resize::Resizer::new());
         }
-        let source = fast_image_resize::images::ImageRef::new(
-            self.width,
-            self.height,
-            &self.data,
-            fast_image_resize::PixelType::U8x3,
-        )
-        .expect("RgbImage holds height * width * 3 bytes");
-        let mut target = fast_image_resize::images::Image::new(
-            size.width,
-            size.height,
-            fast_image_resize::PixelType::U8x3,
-        );
+        // The typed entry point: `Resizer::resize` dispatches over all 13 pixel types, and
+        // each one's kernels would be compiled into this crate.
+        let source = TypedImageRef::<U8x3>::from_buffer(self.width, self.height, &self.data)
+            .expect("RgbImage holds height * width * 3 bytes");
+        let mut data = vec![0; size.width as usize * size.height as usize * 3];
+        let mut target = TypedImage::<U8x3>::from_buffer(size.width, size.height, &mut data)
+            .expect("a buffer of height * width * 3 bytes");
         let options = fast_image_resize::ResizeOptions::new().resize_alg(
             fast_image_resize::ResizeAlg::Convolution(fast_image_resize::FilterType::Bilinear),
         );
         RESIZER
-            .with(|resizer| resizer.borrow_mut().resize(&source, &mut target, &options))
-            .expect("same pixel type, non-empty sizes");
+            .with(|resizer| {
+                resizer
+                    .borrow_mut()
+                    .resize_typed(&source, &mut target, &options)
+            })
+            .expect("non-empty sizes");
+        drop(target);
         RgbImage {
             height: size.height,
             width: size.width,
-            data: target.into_vec(),
+            data,
         }
     }
 
