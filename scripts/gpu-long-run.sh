@@ -17,8 +17,8 @@
 #    scale of EVAL_NOISES (default 0).
 # Everything is packed as PACK_TO/trained.tar.gz after training, replaced by
 # PACK_TO/long.tar.gz at the end, so a call cut short still returns its training.
-# DEVICE (cuda) picks the device; the toy settings in tests/tests/integration/gpu_long_run_script.rs run it
-# on CPU.
+# DEVICE (cuda) picks the device; the toy settings in
+# tests/tests/integration/gpu_long_run_script.rs run it on CPU.
 set -uo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 bin=$(cd "${1:?usage: BIN_DIR WORK_DIR LIMIT_S}" && pwd)
