@@ -20,6 +20,7 @@ fn frames(size: u32, noisy: bool) -> Vec<RgbImage> {
             SimConfig {
                 image_size: size,
                 max_steps: 400,
+                ..SimConfig::default()
             },
             suite.task(2),
             3,

@@ -12,6 +12,7 @@ fn main() -> anyhow::Result<()> {
             SimConfig {
                 image_size: 256,
                 max_steps: 400,
+                ..SimConfig::default()
             },
             suite.task(1),
             5,

@@ -58,6 +58,9 @@ pub struct SynthConfig {
     /// translates in a random direction at [`DRIFT_SPEED`] instead of as commanded (the
     /// commands are still recorded); 0 executes what is recorded.
     pub perturbation: f32,
+    /// Every episode starts from the layout of this seed ([`SimConfig::shared_layout`]);
+    /// `None` draws one per episode.
+    pub shared_layout: Option<u64>,
 }
 
 /// Steps one drift of [`SynthConfig::perturbation`] lasts.
@@ -82,6 +85,7 @@ impl Default for SynthConfig {
             threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
             geometry_teacher_dim: None,
             perturbation: 0.0,
+            shared_layout: None,
         }
     }
 }
@@ -105,6 +109,7 @@ pub fn generate_episode(config: &SynthConfig, index: u64) -> Result<SyntheticEpi
     let sim_config = SimConfig {
         image_size: config.image_size,
         max_steps: config.max_steps,
+        shared_layout: config.shared_layout,
     };
     let size = ImageSize::square(config.image_size);
     let teacher = config
@@ -277,6 +282,10 @@ pub fn write_synthetic_store_with_geometry(
             format!("--suite {}", suites.join(","))
         }
     };
+    let layout = config
+        .shared_layout
+        .map(|seed| format!(" --shared-layout {seed}"))
+        .unwrap_or_default();
     let mut writer = StoreWriter::create(
         url,
         WriterConfig {
@@ -289,7 +298,7 @@ pub fn write_synthetic_store_with_geometry(
             state_dim: STATE_DIM + PRIVILEGED_STATE_DIM,
             created_by: format!(
                 "sgwam-dataset {} synth {selection} --episodes {} --seed {} --image-size {} \
-                 --perturbation {}",
+                 --perturbation {}{layout}",
                 env!("CARGO_PKG_VERSION"),
                 config.episodes,
                 config.seed,

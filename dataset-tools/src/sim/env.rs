@@ -31,6 +31,11 @@ pub struct SimConfig {
     pub image_size: u32,
     /// Steps after which an episode ends unsuccessfully.
     pub max_steps: u32,
+    /// Every reset draws the layout of this seed alone, whatever the task and episode seed:
+    /// the tasks of one scene (the `goal` suite's ten) then start from the same object
+    /// positions, so only the instruction tells them apart. A task whose goals that draw
+    /// does not leave clear takes the next clear one. `None` draws a layout per episode.
+    pub shared_layout: Option<u64>,
 }
 
 impl Default for SimConfig {
@@ -38,6 +43,7 @@ impl Default for SimConfig {
         SimConfig {
             image_size: 128,
             max_steps: 400,
+            shared_layout: None,
         }
     }
 }
@@ -93,13 +99,13 @@ impl TabletopSim {
         sim
     }
 
-    /// Samples a new layout for the same task and returns the first observation.
+    /// Samples a new layout for the same task (the shared one, if the config names it) and
+    /// returns the first observation.
     pub fn reset(&mut self, episode_seed: u64) -> Observation {
-        let mut rng = Rng::new(derive_seed(&[
-            episode_seed,
-            self.task.task_id as u64,
-            0x1A4E,
-        ]));
+        let mut rng = Rng::new(match self.config.shared_layout {
+            Some(layout_seed) => derive_seed(&[layout_seed, 0x5A4E]),
+            None => derive_seed(&[episode_seed, self.task.task_id as u64, 0x1A4E]),
+        });
         let mut attempt = 0u64;
         loop {
             let objects = sample_layout(&self.task, &mut rng);

@@ -160,6 +160,7 @@ mod tests {
         let config = SimConfig {
             image_size: 64,
             max_steps: 10,
+            ..SimConfig::default()
         };
         let sim = TabletopSim::new(config, Suite::Object.task(1), 5);
         let points = render_main_points(sim.world(), size);

@@ -8,6 +8,7 @@ fn run_expert(suite: Suite, task_id: u32, seed: u64) -> (bool, u32, TabletopSim)
         SimConfig {
             image_size: 32,
             max_steps: 500,
+            ..SimConfig::default()
         },
         suite.task(task_id),
         seed,
@@ -63,6 +64,7 @@ fn actions_determine_the_next_frames() {
         SimConfig {
             image_size: 64,
             max_steps: 100,
+            ..SimConfig::default()
         },
         Suite::Object.task(0),
         1,
@@ -111,6 +113,7 @@ fn observations_have_the_configured_size_and_are_not_blank() {
         SimConfig {
             image_size: 48,
             max_steps: 10,
+            ..SimConfig::default()
         },
         Suite::Spatial.task(4),
         2,
@@ -135,6 +138,7 @@ fn perturbed_layouts_and_gripper_starts_change_the_scene_and_stay_solvable() {
     let config = SimConfig {
         image_size: 32,
         max_steps: 500,
+        ..SimConfig::default()
     };
     let (mut solved, mut total) = (0, 0);
     for suite in Suite::ALL {
@@ -174,6 +178,7 @@ fn the_privileged_state_holds_the_gripper_every_object_and_the_task() {
     let config = SimConfig {
         image_size: 16,
         max_steps: 50,
+        ..SimConfig::default()
     };
     for suite in Suite::ALL {
         for task_id in 0..crate::sim::TASKS_PER_SUITE {
@@ -211,4 +216,31 @@ fn the_privileged_state_holds_the_gripper_every_object_and_the_task() {
             assert_eq!(one_hot.iter().sum::<f32>(), 1.0);
         }
     }
+}
+
+#[test]
+fn a_shared_layout_is_the_same_scene_for_every_goal_task() {
+    let layout = |task_id: u32, shared_layout: Option<u64>, episode_seed: u64| {
+        let config = SimConfig {
+            shared_layout,
+            ..SimConfig::default()
+        };
+        let sim = TabletopSim::new(config, Suite::Goal.task(task_id), episode_seed);
+        sim.world().objects.clone()
+    };
+    // Most draws are clear for all ten goals; those seeds give one scene whatever the task.
+    let shared: Vec<u64> = (0..8)
+        .filter(|&seed| {
+            (1..TASKS_PER_SUITE).all(|task| layout(task, Some(seed), 0) == layout(0, Some(seed), 0))
+        })
+        .collect();
+    assert!(shared.len() >= 6, "seeds shared by every task: {shared:?}");
+    assert_ne!(layout(0, Some(shared[0]), 0), layout(0, Some(shared[1]), 0));
+    // The episode seed no longer matters once the layout is shared; it does otherwise.
+    assert_eq!(
+        layout(4, Some(shared[0]), 99),
+        layout(4, Some(shared[0]), 0)
+    );
+    assert_ne!(layout(4, None, 99), layout(4, None, 0));
+    assert_ne!(layout(4, None, 0), layout(5, None, 0));
 }

@@ -25,6 +25,7 @@ fn replay(config: &SynthConfig, episode: &SyntheticEpisode) -> TabletopSim {
         SimConfig {
             image_size: config.image_size,
             max_steps: config.max_steps,
+            ..SimConfig::default()
         },
         episode.suite.task(episode.task_id),
         episode.seed,
@@ -140,6 +141,7 @@ fn the_geometry_teacher_cache_holds_each_frames_scene_geometry() {
         SimConfig {
             image_size: config.image_size,
             max_steps: config.max_steps,
+            ..SimConfig::default()
         },
         episode.suite.task(episode.task_id),
         episode.seed,
@@ -261,4 +263,44 @@ fn a_perturbation_outside_zero_to_one_is_refused_by_name() {
     };
     let err = write_synthetic_store(path.to_str().unwrap(), &config, |_| {}).unwrap_err();
     assert!(err.to_string().contains("perturbation"), "{err}");
+}
+
+/// With a shared layout the goal suite's tasks start from one scene: the first frames of
+/// different tasks are the same image, and only the instruction differs.
+#[test]
+fn a_shared_layout_leaves_only_the_instruction_to_tell_goal_tasks_apart() {
+    let config = SynthConfig {
+        tasks: Some(vec![(Suite::Goal, 0), (Suite::Goal, 1)]),
+        shared_layout: Some(3),
+        ..config(1)
+    };
+    let first = generate_episode(&config, 0).unwrap();
+    let second = generate_episode(&config, 1).unwrap();
+    assert_eq!((first.task_id, second.task_id), (0, 1));
+    assert_ne!(first.instruction, second.instruction);
+    assert_eq!(first.frames[0].main, second.frames[0].main);
+    assert_ne!(
+        first.frames.last().unwrap().main,
+        second.frames.last().unwrap().main
+    );
+    let drawn = SynthConfig {
+        shared_layout: None,
+        ..config.clone()
+    };
+    let (a, b) = (
+        generate_episode(&drawn, 0).unwrap(),
+        generate_episode(&drawn, 2).unwrap(),
+    );
+    assert_ne!(
+        a.frames[0].main, b.frames[0].main,
+        "per-episode layouts coincide"
+    );
+
+    let path = temp_path("synth-shared-layout");
+    let manifest = write_synthetic_store(path.to_str().unwrap(), &config, |_| {}).unwrap();
+    assert!(
+        manifest.created_by.contains("--shared-layout 3"),
+        "{}",
+        manifest.created_by
+    );
 }

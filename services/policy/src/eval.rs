@@ -50,6 +50,10 @@ pub struct EvalConfig {
     pub strips: Option<PathBuf>,
     /// Most episodes run in lockstep, one policy call serving all of them.
     pub batch_episodes: usize,
+    /// Every episode starts from the layout of this seed ([`SimConfig::shared_layout`], as
+    /// `sgwam-dataset synth --shared-layout`); perturbations apply on top of it. `None`
+    /// draws a layout per episode.
+    pub shared_layout: Option<u64>,
 }
 
 impl Default for EvalConfig {
@@ -65,6 +69,7 @@ impl Default for EvalConfig {
             seed: 1_000_003,
             strips: None,
             batch_episodes: 256,
+            shared_layout: None,
         }
     }
 }
@@ -347,6 +352,7 @@ fn run_lockstep(
     let sim_config = SimConfig {
         image_size: config.image_size,
         max_steps: config.max_steps,
+        shared_layout: config.shared_layout,
     };
     let mut envs: Vec<Episode> = parallel_map(group.to_vec(), |planned| {
         Episode::new(sim_config, planned, config)
@@ -666,6 +672,7 @@ mod tests {
             let sim_config = SimConfig {
                 image_size: self.config.image_size,
                 max_steps: self.config.max_steps,
+                shared_layout: self.config.shared_layout,
             };
             let end = (self.next + self.config.batch_episodes).min(self.planned.len());
             self.mirrors = self.planned[self.next..end]
@@ -748,6 +755,25 @@ mod tests {
                 .filter(|e| e.success)
                 .all(|e| e.steps < 400)
         );
+    }
+
+    /// The evaluator starts every episode from the shared layout, as the mirror does: were
+    /// the two scenes different, the mirror's chunks would fail the evaluator's episodes.
+    #[test]
+    fn a_shared_layout_is_the_scene_of_every_episode() {
+        let config = EvalConfig {
+            suites: vec![Suite::Goal],
+            tasks_per_suite: 4,
+            episodes_per_task: 2,
+            image_size: 16,
+            shared_layout: Some(3),
+            ..EvalConfig::default()
+        };
+        let mut expert = ExpertMirror::new(&config);
+        let report = evaluate(&mut expert, &config, |_| {}).unwrap();
+        let all = &report.rates.iter().find(|(_, s, _)| s == "all").unwrap().2;
+        assert_eq!(all.episodes, 8);
+        assert!(all.rate >= 0.85, "the expert scored {all:?}");
     }
 
     #[test]

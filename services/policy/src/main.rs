@@ -109,6 +109,11 @@ struct EvalSettings {
     /// Most episodes run in lockstep, one batched policy call serving all of them.
     #[arg(long, default_value_t = 256)]
     batch_episodes: usize,
+    /// Start every episode from the layout of this seed, the same for every task of a scene
+    /// (as `sgwam-dataset synth --shared-layout`); add `--perturbations layout` to move the
+    /// objects a little around it.
+    #[arg(long, value_name = "SEED")]
+    shared_layout: Option<u64>,
     /// Writes eval.json, eval.md and rollout strips (strips/*.png) here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -233,6 +238,7 @@ impl EvalSettings {
             seed: self.layout_seed,
             strips: self.out.as_ref().map(|d| d.join("strips")),
             batch_episodes: self.batch_episodes,
+            shared_layout: self.shared_layout,
         })
     }
 }

@@ -215,6 +215,7 @@ mod tests {
         let config = SimConfig {
             image_size: 48,
             max_steps: 50,
+            ..SimConfig::default()
         };
         let task = Suite::Object.task(2);
         let plain = TabletopSim::new(config, task.clone(), 4);

@@ -644,6 +644,7 @@ fn a_checkpoint_maps_its_outputs_to_actions_without_the_training_store() {
         sgwam_dataset::sim::SimConfig {
             image_size: 16,
             max_steps: 10,
+            ..sgwam_dataset::sim::SimConfig::default()
         },
         sgwam_dataset::sim::Suite::Spatial.task(0),
         3,

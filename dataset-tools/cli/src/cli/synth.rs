@@ -52,6 +52,11 @@ pub struct SynthArgs {
     /// expert recovers from a miss (DART); 0 executes what is recorded.
     #[arg(long, default_value_t = 0.0)]
     perturbation: f32,
+    /// Start every episode from the layout drawn from this seed, the same for every task of
+    /// a scene: on the `goal` suite only the instruction then tells the tasks apart (the
+    /// check of instruction grounding without localisation).
+    #[arg(long, value_name = "SEED")]
+    shared_layout: Option<u64>,
     /// Print one JSON document (the store, its counts, its teacher cache) instead of the
     /// lines for people.
     #[arg(long)]
@@ -122,6 +127,7 @@ pub fn run(args: SynthArgs) -> anyhow::Result<ExitCode> {
         threads: args.threads.unwrap_or(defaults.threads),
         geometry_teacher_dim: args.geometry_teacher,
         perturbation: args.perturbation,
+        shared_layout: args.shared_layout,
         ..defaults
     };
     if args.geometry_teacher == Some(0) {
