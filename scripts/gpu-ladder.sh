@@ -11,7 +11,7 @@
 # bounds a rung's steps from below, STEPS (unset: calibrated to the time) sets them; EPISODES
 # (2000: 50 per task), EVAL_SUITES (spatial object goal long), EVAL_EPISODES (10 per task:
 # 100 a suite), EVAL_TASKS (10 a suite, the first of each),
-# EVAL_MAX_STEPS (400), PACK_WEIGHTS (1: also pack each rung's last checkpoint), TRAIN_LIMIT_S (a rung's training time, unset: no limit), CAL_STEPS (40), RESERVE_S
+# EVAL_MAX_STEPS (400), EVAL_ARGS (more `sgwam-policy eval` flags, e.g. `--shared-layout 3`), PACK_WEIGHTS (1: also pack each rung's last checkpoint), TRAIN_LIMIT_S (a rung's training time, unset: no limit), CAL_STEPS (40), RESERVE_S
 # (time kept for evaluation, 150) and DEVICE (cuda) tune it. Results are packed into
 # PACK_TO/PACK_NAME.tar.gz (ladder) after every stage, so a run cut short keeps what it
 # finished. SYNTH_THREADS (16) writes the store and SYNTH_ARGS adds `sgwam-dataset synth`
@@ -112,7 +112,7 @@ run_rung() {
   for suite in ${EVAL_SUITES:-spatial object goal long}; do
     if "$bin/sgwam-policy" eval "$checkpoint" --device "$device" --suite "$suite" \
       --episodes-per-task "${EVAL_EPISODES:-10}" --tasks-per-suite "${EVAL_TASKS:-10}" \
-      --max-steps "${EVAL_MAX_STEPS:-400}" --out "$run-eval-$suite" \
+      --max-steps "${EVAL_MAX_STEPS:-400}" ${EVAL_ARGS:-} --out "$run-eval-$suite" \
       >"$run-eval-$suite.txt" 2>&1; then pack; else log "$name $suite evaluation failed"; fi &
   done
   wait
