@@ -74,6 +74,17 @@ impl Default for EvalConfig {
     }
 }
 
+impl EvalConfig {
+    /// The simulator every episode of this evaluation runs in.
+    pub fn sim_config(&self) -> SimConfig {
+        SimConfig {
+            image_size: self.image_size,
+            max_steps: self.max_steps,
+            shared_layout: self.shared_layout,
+        }
+    }
+}
+
 /// One episode's result.
 #[derive(Debug, Clone, Serialize)]
 pub struct EpisodeResult {
@@ -349,11 +360,7 @@ fn run_lockstep(
     group: &[Planned],
     ended: &mut dyn FnMut(&Planned),
 ) -> anyhow::Result<Vec<EpisodeResult>> {
-    let sim_config = SimConfig {
-        image_size: config.image_size,
-        max_steps: config.max_steps,
-        shared_layout: config.shared_layout,
-    };
+    let sim_config = config.sim_config();
     let mut envs: Vec<Episode> = parallel_map(group.to_vec(), |planned| {
         Episode::new(sim_config, planned, config)
     });
@@ -669,11 +676,7 @@ mod tests {
 
         /// The evaluator's next lockstep group, in its order.
         fn next_group(&mut self) {
-            let sim_config = SimConfig {
-                image_size: self.config.image_size,
-                max_steps: self.config.max_steps,
-                shared_layout: self.config.shared_layout,
-            };
+            let sim_config = self.config.sim_config();
             let end = (self.next + self.config.batch_episodes).min(self.planned.len());
             self.mirrors = self.planned[self.next..end]
                 .iter()
