@@ -17,8 +17,13 @@
 #include <ATen/ops/_foreach_norm.h>
 #include <ATen/ops/_fused_adamw.h>
 #include <c10/core/CachingDeviceAllocator.h>
+#include <c10/util/Exception.h>
 
+#include <dlfcn.h>
+
+#include <atomic>
 #include <cstdio>
+#include <cstring>
 #include <exception>
 #include <vector>
 
@@ -34,6 +39,33 @@ std::vector<at::Tensor> to_list(at::Tensor* const* tensors, size_t n) {
 int report(const std::exception& e, char* err, size_t err_len) {
   if (err_len > 0) std::snprintf(err, err_len, "%s", e.what());
   return 1;
+}
+
+// c10's CUDA sync-debug mode lives in one object, `c10::cuda::warning_state()`'s static
+// `WarningState` (a single `SyncDebugMode` enum: 0 off, 1 warn, 2 error). The accessor is
+// inline in a CUDA header, but the object is a unique symbol that libc10_cuda exports, so
+// it is found by name without compiling against CUDA: a CPU-only libtorch simply lacks it.
+constexpr const char* kSyncDebugState = "_ZZN3c104cuda13warning_stateEvE14warning_state_";
+constexpr const char* kSyncWarning = "called a synchronizing CUDA operation";
+
+// Counts the sync warnings c10 raises in warn mode and hands every other warning to the
+// handler it replaced.
+class SyncCounter : public c10::WarningHandler {
+ public:
+  void process(const c10::Warning& warning) override {
+    if (warning.msg().find(kSyncWarning) != std::string::npos) {
+      count.fetch_add(1, std::memory_order_relaxed);
+    } else if (previous != nullptr) {
+      previous->process(warning);
+    }
+  }
+  c10::WarningHandler* previous = nullptr;
+  std::atomic<int64_t> count{0};
+};
+
+SyncCounter& sync_counter() {
+  static SyncCounter counter;
+  return counter;
 }
 
 }  // namespace
@@ -138,5 +170,27 @@ int sgwam_cuda_memory_stats(int device, int reset_peak, int64_t* out, char* err,
     return report(e, err, err_len);
   }
 }
+
+// Sets c10's CUDA sync-debug mode (0 off, 1 warn, 2 error) and, from warn on, counts the
+// sync warnings raised on the calling thread (c10's warning handler is per thread).
+int sgwam_cuda_sync_debug(int mode, char* err, size_t err_len) {
+  auto* state = static_cast<int*>(dlsym(RTLD_DEFAULT, kSyncDebugState));
+  if (state == nullptr) {
+    if (err_len > 0)
+      std::snprintf(err, err_len, "libc10_cuda is not loaded (no %s): a CPU-only libtorch",
+                    kSyncDebugState);
+    return 1;
+  }
+  *state = mode;
+  auto& counter = sync_counter();
+  if (mode != 0 && c10::WarningUtils::get_warning_handler() != &counter) {
+    counter.previous = c10::WarningUtils::get_warning_handler();
+    c10::WarningUtils::set_warning_handler(&counter);
+  }
+  return 0;
+}
+
+// The sync warnings counted since the last call.
+int64_t sgwam_cuda_syncs_take() { return sync_counter().count.exchange(0); }
 
 }  // extern "C"

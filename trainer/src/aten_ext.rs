@@ -1,8 +1,8 @@
 #![allow(unsafe_code)] // FFI to csrc/aten_ext.cpp; every call is wrapped in a safe function here.
 
 //! Safe wrappers of the ATen functions in `trainer/csrc/aten_ext.cpp` that tch 0.24 does not
-//! bind: torch's fused AdamW, the `_foreach_*` operators, and the CUDA caching allocator's
-//! counters.
+//! bind: torch's fused AdamW, the `_foreach_*` operators, the CUDA caching allocator's
+//! counters, and c10's CUDA sync-debug mode with a counter of the syncs it reports.
 //!
 //! On a GPU the per-parameter path launches about a dozen kernels for each of the policy's
 //! ~400 parameters every step; these launch a handful for all of them (what PyTorch's
@@ -81,6 +81,8 @@ unsafe extern "C" {
         err: *mut c_char,
         err_len: usize,
     ) -> c_int;
+    fn sgwam_cuda_sync_debug(mode: c_int, err: *mut c_char, err_len: usize) -> c_int;
+    fn sgwam_cuda_syncs_take() -> i64;
 }
 
 /// The hyperparameters of one fused AdamW call (one parameter group).
@@ -236,6 +238,32 @@ pub fn cuda_memory_stats(index: usize, reset_peak: bool) -> Result<CudaMemorySta
     })
 }
 
+/// c10's CUDA sync-debug modes (`torch.cuda.set_sync_debug_mode`): what an operation that
+/// makes the host wait for the GPU (a device-to-host read, a copy from pageable memory, a
+/// stream synchronize) does besides waiting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SyncDebug {
+    Off = 0,
+    /// Raise a warning, which [`cuda_syncs_take`] counts.
+    Warn = 1,
+    /// Fail the operation, naming it in the error.
+    Error = 2,
+}
+
+/// Sets the sync-debug mode for every CUDA device. From [`SyncDebug::Warn`] on, the sync
+/// warnings raised on the calling thread are counted instead of printed. Fails where
+/// libtorch has no CUDA runtime.
+pub fn cuda_sync_debug(mode: SyncDebug) -> Result<(), AtenError> {
+    checked("cuda_sync_debug", |err, len| unsafe {
+        sgwam_cuda_sync_debug(mode as c_int, err, len)
+    })
+}
+
+/// The host syncs counted since the last call (in [`SyncDebug::Warn`] mode).
+pub fn cuda_syncs_take() -> i64 {
+    unsafe { sgwam_cuda_syncs_take() }
+}
+
 fn ptrs(tensors: &[&Tensor]) -> Vec<*const C_tensor> {
     tensors.iter().map(|t| t.as_ptr()).collect()
 }
@@ -322,5 +350,28 @@ mod tests {
         assert!(err.contains("foreach_lerp"), "{err}");
         let err = foreach_copy_(&[&a], &[]).unwrap_err().to_string();
         assert!(err.contains("different lengths"), "{err}");
+    }
+
+    /// On a GPU: a device read is counted, device-only work is not. Without one the switch
+    /// either works (a CUDA build of libtorch, nothing to count) or names what is missing.
+    #[test]
+    fn host_syncs_are_counted_in_warn_mode() {
+        if !tch::Cuda::is_available() {
+            if let Err(error) = cuda_sync_debug(SyncDebug::Warn) {
+                assert!(error.to_string().contains("CPU-only"), "{error}");
+            }
+            cuda_sync_debug(SyncDebug::Off).ok();
+            return;
+        }
+        let x = Tensor::ones([4], (Kind::Float, Device::Cuda(0)));
+        cuda_sync_debug(SyncDebug::Warn).unwrap();
+        cuda_syncs_take();
+        let y = (&x * 2.0).sum(Kind::Float);
+        assert_eq!(cuda_syncs_take(), 0);
+        assert_eq!(y.double_value(&[]), 8.0);
+        assert!(cuda_syncs_take() >= 1);
+        cuda_sync_debug(SyncDebug::Off).unwrap();
+        let _ = y.double_value(&[]);
+        assert_eq!(cuda_syncs_take(), 0);
     }
 }

@@ -25,7 +25,7 @@ use sgwam_trainer::aten_ext::{CudaMemoryStats, cuda_memory_stats};
 use sgwam_trainer::collective::{NcclCollective, NcclConfig, NcclUniqueId};
 use sgwam_trainer::train::config::{ActivationCheckpointing, DataConfig, Precision};
 use sgwam_trainer::train::flops::step_flops;
-use sgwam_trainer::train::phases::{PHASES, PhaseTimer, synchronize};
+use sgwam_trainer::train::phases::{BETWEEN_STEPS, PHASES, PhaseTimer, synchronize};
 use sgwam_trainer::train::trainer::default_source;
 use sgwam_trainer::train::{SingleProcess, TrainConfig, Trainer};
 
@@ -155,6 +155,7 @@ fn measure(
         trainer.train_step()?;
     }
     let phases = trainer.phases.take().expect("set above").means();
+    let syncs = count_host_syncs(&mut trainer, device)?;
     let shape = trainer.last_batch_shape.context("no step ran")?;
     let flops = step_flops(&config.model, shape)?;
     let model_s: f64 = phases
@@ -179,6 +180,7 @@ fn measure(
         "step_s": step_s,
         "samples_per_s": batch as f64 / step_s,
         "phases_s": phases,
+        "host_syncs_per_step": syncs,
         "model_step_s": model_s,
         "model_samples_per_s": batch as f64 / model_s,
         "flops_per_step": flops.step(),
@@ -195,6 +197,29 @@ fn measure(
     });
     print_table(&line);
     Ok(line)
+}
+
+/// The host syncs of each phase over two more steps, on a CUDA device (None elsewhere, or
+/// where libtorch cannot report them).
+fn count_host_syncs(
+    trainer: &mut Trainer,
+    device: Device,
+) -> anyhow::Result<Option<std::collections::BTreeMap<&'static str, f64>>> {
+    if !device.is_cuda() {
+        return Ok(None);
+    }
+    let counter = match PhaseTimer::counting_syncs(device) {
+        Ok(counter) => counter,
+        Err(error) => {
+            eprintln!("host syncs not counted: {error}");
+            return Ok(None);
+        }
+    };
+    trainer.phases = Some(counter);
+    let stepped = (0..2).try_for_each(|_| trainer.train_step().map(|_| ()));
+    let syncs = trainer.phases.take().and_then(|mut c| c.finish_counting());
+    stepped?;
+    Ok(syncs)
 }
 
 fn print_table(line: &serde_json::Value) {
@@ -220,10 +245,15 @@ fn print_table(line: &serde_json::Value) {
     );
     for phase in PHASES {
         eprintln!(
-            "  {phase:>14}: {:8.2} ms",
-            1e3 * line["phases_s"][phase].as_f64().unwrap_or(0.0)
+            "  {phase:>14}: {:8.2} ms, {} host syncs",
+            1e3 * line["phases_s"][phase].as_f64().unwrap_or(0.0),
+            line["host_syncs_per_step"][phase]
         );
     }
+    eprintln!(
+        "  {:>14}: {} host syncs",
+        BETWEEN_STEPS, line["host_syncs_per_step"][BETWEEN_STEPS]
+    );
 }
 
 /// The time the step spends in its Gated DeltaNet layers, measured on one layer of the
