@@ -1,9 +1,14 @@
 #!/usr/bin/env bash
 # Every GPU figure the open issues ask for, in one run on a GPU machine, stage by stage:
 #
-#   bench    the full-size training step (#7): ours at batch 12 and 16 with activation
-#            checkpointing off and on the decoder, batch 32 with it on, then the PyTorch
-#            reference at 12 and 16 (bench/pytorch_reference/sgwam_step.py), same card
+#   ladder   a rung of the replication ladder first (scripts/gpu-ladder.sh, configured by its
+#            own variables: RUNGS, SYNTH_ARGS, ...), within LADDER_LIMIT_S (470), with the
+#            binaries of LADDER_BIN (default BIN_DIR); its results go to PACK_TO itself
+#   bench    the full-size training step: ours at BENCH_BATCHES (12,16) with activation
+#            checkpointing BENCH_CHECKPOINTING (off,decoder), batch 32 with it on unless
+#            BENCH_B32=0, then the PyTorch reference at 12 and 16
+#            (bench/pytorch_reference/sgwam_step.py) unless BENCH_TORCH=0, same card; each
+#            configuration's phases carry their host syncs per step
 #   teacher  our VGGT-1B teacher against the official implementation (#5), batches 8 and 32
 #            (scripts/teacher-gpu-bench.sh)
 #   rep      the ablation replication's training (#11): scripts/replicate-ablations.sh with
@@ -16,7 +21,7 @@
 #
 # BIN_DIR holds release binaries built on the dev machine (they find the GPU machine's
 # libtorch through LD_LIBRARY_PATH, set here from its torch package). STAGES: comma-separated,
-# default bench,teacher,rep. LIMIT_S (default 560): the whole run's time; each stage's
+# default bench,teacher,rep (ladder runs only when named). LIMIT_S (default 560): the whole run's time; each stage's
 # timeout is cut from it, so a stage that runs long costs only itself. PACK_TO: when set,
 # every finished stage is packed there as <stage>.tar.gz at once (what a time-limited remote
 # call gets back even when a later stage is killed); files over 15 MB are split.
@@ -34,6 +39,8 @@ limit=${LIMIT_S:-560}
 t0=$(date +%s)
 elapsed() { echo $(($(date +%s) - t0)); }
 left() { echo $((limit - $(elapsed))); }
+# A stage's timeout: the seconds it asks for, or what is left of the run, less 10 s to pack.
+within() { local rest=$(($(left) - 10)); echo $(($1 < rest ? $1 : rest)); }
 log() { echo "[$(elapsed)s] $*"; }
 mkdir -p "$work"
 work=$(cd "$work" && pwd)
@@ -63,24 +70,38 @@ env_info() {
   echo "cores $(nproc)"
 }
 
+if [[ $stages == *,ladder,* ]]; then
+  log "ladder: ${RUNGS:-pixel_resnet}"
+  ladder_limit=${LADDER_LIMIT_S:-470}
+  mkdir -p "${PACK_TO:-$work}"
+  PACK_TO=${PACK_TO:-$work} timeout "$ladder_limit" scripts/gpu-ladder.sh "${LADDER_BIN:-$bin}" \
+    "$ladder_limit" >"$work/ladder.txt" 2>&1
+  log "ladder: rc=$?"
+  tail -12 "$work/ladder.txt"
+fi
+
 if [[ $stages == *,bench,* ]]; then
   out=$work/bench
   mkdir -p "$out"
   env_info 2>&1 | tee "$out/env.txt"
   log "bench: ours"
-  timeout $((limit * 37 / 100)) "$bin/sgwam-trainer" bench --device cuda --precision bf16 --batch 12,16 \
-    --warmup 2 --steps 4 --checkpointing off,decoder --json-out "$out/ours.jsonl" >"$out/ours.txt" 2>&1
+  timeout "$(within $((limit * 37 / 100)))" "$bin/sgwam-trainer" bench --device cuda --precision bf16 \
+    --batch "${BENCH_BATCHES:-12,16}" --warmup 2 --steps 4 \
+    --checkpointing "${BENCH_CHECKPOINTING:-off,decoder}" --json-out "$out/ours.jsonl" >"$out/ours.txt" 2>&1
   echo "rc=$?" >>"$out/ours.txt"
-  if [ "$(elapsed)" -lt $((limit / 3)) ]; then
+  pack bench
+  if [ "${BENCH_B32:-1}" = 1 ] && [ "$(elapsed)" -lt $((limit / 3)) ]; then
     timeout 50 "$bin/sgwam-trainer" bench --device cuda --precision bf16 --batch 32 --warmup 1 --steps 3 \
       --checkpointing decoder --json-out "$out/ours_b32.jsonl" >"$out/ours_b32.txt" 2>&1
     echo "rc=$?" >>"$out/ours_b32.txt"
   fi
-  log "bench: PyTorch reference"
-  timeout $((limit * 30 / 100)) python3 bench/pytorch_reference/sgwam_step.py --device cuda --dtype bf16 \
-    --batch 12 16 --warmup 2 --steps 4 --instruction-tokens 47 --json-out "$out/torch.json" >"$out/torch.txt" 2>&1
-  echo "rc=$?" >>"$out/torch.txt"
-  tail -30 "$out/ours.txt" "$out/torch.txt"
+  if [ "${BENCH_TORCH:-1}" = 1 ]; then
+    log "bench: PyTorch reference"
+    timeout "$(within $((limit * 30 / 100)))" python3 bench/pytorch_reference/sgwam_step.py --device cuda --dtype bf16 \
+      --batch 12 16 --warmup 2 --steps 4 --instruction-tokens 47 --json-out "$out/torch.json" >"$out/torch.txt" 2>&1
+    echo "rc=$?" >>"$out/torch.txt"
+  fi
+  tail -30 "$out"/*.txt
   pack bench
 fi
 

@@ -8,6 +8,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::error::ModelError;
 use crate::qwen3_5::GridThw;
+use crate::qwen3_5::upload::upload;
 
 /// The processor settings of Qwen3.5's `preprocessor_config.json`.
 #[derive(Debug, Clone, PartialEq)]
@@ -240,12 +241,14 @@ fn patches_of(pixels: &Tensor, config: &ImageProcessorConfig) -> Result<(Tensor,
     let (height, width) = processed_size(size[2], size[3], config)?;
     let resized = resize(pixels, height, width);
     let device = pixels.device();
-    let mean = Tensor::from_slice(&config.image_mean.map(|m| (m * 255.0) as f32))
-        .view([1, 3, 1, 1])
-        .to_device(device);
-    let std = Tensor::from_slice(&config.image_std.map(|s| (s * 255.0) as f32))
-        .view([1, 3, 1, 1])
-        .to_device(device);
+    let channel_values = |values: [f64; 3]| {
+        let values = Tensor::from_slice(&values.map(|v| (v * 255.0) as f32));
+        upload(&values, device).view([1, 3, 1, 1])
+    };
+    let (mean, std) = (
+        channel_values(config.image_mean),
+        channel_values(config.image_std),
+    );
     Ok(patchify(&((resized - mean) / std), config))
 }
 

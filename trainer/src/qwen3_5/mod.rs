@@ -13,6 +13,7 @@ pub mod model;
 pub mod norm;
 pub mod rope_index;
 pub mod rotary;
+pub mod upload;
 pub mod vision;
 
 pub use config::{LayerType, Qwen3_5Config};

@@ -9,6 +9,7 @@ use super::checkpointing::Recompute;
 use super::config::Qwen3_5Config;
 use super::decoder::TextModel;
 use super::rope_index::rope_positions;
+use super::upload::upload;
 use super::vision::{GridThw, VisionTower};
 use crate::error::ModelError;
 use crate::preprocess::Pixels;
@@ -87,13 +88,21 @@ impl Qwen3_5Model {
         recompute: Option<&mut Recompute<'a>>,
     ) -> Result<EmbeddedSequence, ModelError> {
         let device = self.visual.device();
-        let input_ids = batch.input_ids.to_device(device);
-        let attention_mask = batch.attention_mask.to_device(device);
+        // The ids are read on the host (where the loader leaves them) to lay out positions
+        // and image slots, and uploaded without waiting: nothing here reads the device back.
         let ids = to_rows(&batch.input_ids, "input_ids")?;
         let mask = to_rows(&batch.attention_mask, "attention_mask")?;
+        let input_ids = upload(&batch.input_ids, device);
+        let attention_mask = upload(&batch.attention_mask, device);
         let mut embeds = self.language_model.embed(&input_ids);
-        let image_mask = input_ids.eq(self.config.image_token_id);
-        let n_image_tokens = image_mask.sum(Kind::Int64).int64_value(&[]);
+        let image_slots: Vec<i64> = ids
+            .iter()
+            .flatten()
+            .enumerate()
+            .filter(|(_, id)| **id == self.config.image_token_id)
+            .map(|(slot, _)| slot as i64)
+            .collect();
+        let n_image_tokens = image_slots.len() as i64;
         let merge = self.config.vision_config.spatial_merge_size;
         let expected: i64 = batch
             .image_grid_thw
@@ -121,8 +130,14 @@ impl Qwen3_5Model {
                 .visual
                 .forward_with(&patches, &batch.image_grid_thw, recompute)
                 .to_kind(embeds.kind());
-            embeds =
-                embeds.masked_scatter(&image_mask.unsqueeze(-1).expand_as(&embeds), &image_embeds);
+            // Image features fill the placeholders in reading order (masked_scatter's
+            // order), at slots known on the host: no count of the mask on the device.
+            let (b, t, d) = embeds.size3()?;
+            let slots = upload(&Tensor::from_slice(&image_slots), device);
+            embeds = embeds
+                .view([b * t, d])
+                .index_copy(0, &slots, &image_embeds)
+                .view([b, t, d]);
         }
         let positions = rope_positions(
             &ids,
@@ -136,15 +151,17 @@ impl Qwen3_5Model {
             message,
         })?;
         let (b, t) = (ids.len() as i64, ids.first().map_or(0, Vec::len) as i64);
-        let position_ids = Tensor::stack(
-            &positions
-                .axes
-                .iter()
-                .map(|axis| Tensor::from_slice(axis).view([b, t]))
-                .collect::<Vec<_>>(),
-            0,
-        )
-        .to_device(device);
+        let position_ids = upload(
+            &Tensor::stack(
+                &positions
+                    .axes
+                    .iter()
+                    .map(|axis| Tensor::from_slice(axis).view([b, t]))
+                    .collect::<Vec<_>>(),
+                0,
+            ),
+            device,
+        );
         let padded = mask.iter().flatten().any(|&m| m == 0);
         Ok(EmbeddedSequence {
             embeds,
@@ -171,6 +188,7 @@ pub fn is_ignored_checkpoint_tensor(name: &str) -> bool {
     name.starts_with("mtp.") || name == "lm_head.weight"
 }
 
+/// A `[B, T]` tensor's rows on the host (read back, and so waited for, if it is on a GPU).
 fn to_rows(tensor: &Tensor, name: &str) -> Result<Vec<Vec<i64>>, ModelError> {
     let size = tensor.size();
     if size.len() != 2 {

@@ -4,6 +4,7 @@
 use tch::{Device, Kind, Tensor};
 
 use super::config::Qwen3_5Config;
+use super::upload::upload;
 
 /// `cat(-x2, x1)` over the last dimension.
 pub fn rotate_half(xs: &Tensor) -> Tensor {
@@ -56,12 +57,11 @@ impl TextRotaryEmbedding {
     /// `kind` (computed in fp32 first, as transformers does).
     pub fn cos_sin(&self, position_ids: &Tensor, kind: Kind) -> (Tensor, Tensor) {
         let device = position_ids.device();
-        let inv_freq = Tensor::from_slice(&self.inv_freq).to_device(device);
+        let inv_freq = upload(&Tensor::from_slice(&self.inv_freq), device);
         // [3, B, T, F]
         let freqs = position_ids.to_kind(Kind::Float).unsqueeze(-1) * inv_freq;
         let size = freqs.size();
-        let axis = Tensor::from_slice(&self.axis_of_frequency)
-            .to_device(device)
+        let axis = upload(&Tensor::from_slice(&self.axis_of_frequency), device)
             .view([1, 1, 1, -1])
             .expand([1, size[1], size[2], size[3]], false);
         let freqs = freqs.gather(0, &axis, false).squeeze_dim(0);
@@ -110,13 +110,9 @@ impl VisionRotaryEmbedding {
 
     /// `rows`, `cols`: the patch coordinates `[N]`. Returns fp32 `(cos, sin)`, `[N, head_dim]`.
     pub fn cos_sin(&self, rows: &[i64], cols: &[i64], device: Device) -> (Tensor, Tensor) {
-        let inv_freq = Tensor::from_slice(&self.inv_freq).to_device(device);
-        let rows = Tensor::from_slice(rows)
-            .to_device(device)
-            .to_kind(Kind::Float);
-        let cols = Tensor::from_slice(cols)
-            .to_device(device)
-            .to_kind(Kind::Float);
+        let inv_freq = upload(&Tensor::from_slice(&self.inv_freq), device);
+        let rows = upload(&Tensor::from_slice(rows), device).to_kind(Kind::Float);
+        let cols = upload(&Tensor::from_slice(cols), device).to_kind(Kind::Float);
         let freq_h = rows.unsqueeze(-1) * &inv_freq;
         let freq_w = cols.unsqueeze(-1) * &inv_freq;
         let hw = Tensor::cat(&[freq_h, freq_w], -1);

@@ -6,6 +6,7 @@ use tch::{Device, Tensor, nn, nn::Module};
 
 use super::config::Qwen3_5Config;
 use super::rotary::{VisionRotaryEmbedding, apply_vision_rotary};
+use super::upload::upload;
 
 /// The grid of one image or video in patches: `(t, h, w)`, as `image_grid_thw` rows.
 pub type GridThw = [i64; 3];
@@ -293,10 +294,8 @@ impl VisionTower {
             .linear(&weight, Some(&self.patch_bias));
 
         let (rows, cols, taps, tap_weights, segments) = self.patch_layout(grids);
-        let taps = Tensor::from_slice(&taps).to_device(device);
-        let tap_weights = Tensor::from_slice(&tap_weights)
-            .to_device(device)
-            .view([-1, 4, 1]);
+        let taps = upload(&Tensor::from_slice(&taps), device);
+        let tap_weights = upload(&Tensor::from_slice(&tap_weights), device).view([-1, 4, 1]);
         let n = rows.len() as i64;
         let positions = (self.pos_embed.index_select(0, &taps).view([n, 4, -1]) * tap_weights)
             .sum_dim_intlist(1, false, None);

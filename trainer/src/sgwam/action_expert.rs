@@ -9,6 +9,7 @@ use tch::{Kind, Tensor, nn, nn::Module};
 
 use super::config::{ActionExpertConfig, TauSampling};
 use super::layers::{AdaptiveLayerNorm, FeedForward, MultiHeadAttention, sinusoidal_embedding};
+use crate::qwen3_5::upload::upload;
 
 /// Width of the sinusoidal time features before the time MLP.
 const TIME_FEATURES: i64 = 256;
@@ -165,8 +166,8 @@ impl ActionExpert {
             })
             .unzip();
         (
-            Tensor::cat(&taus, 0).to_device(device),
-            Tensor::cat(&noises, 0).to_device(device),
+            upload(&Tensor::cat(&taus, 0), device),
+            upload(&Tensor::cat(&noises, 0), device),
         )
     }
 

@@ -230,27 +230,32 @@ fn mask_tensor(samples: &[TrainingSample]) -> Result<Tensor, ModelError> {
 }
 
 impl TrainingBatch {
-    /// Every tensor on `device`. From pinned host memory the copies are asynchronous on
-    /// the current stream, which orders them before the kernels that read them.
+    /// Every tensor on `device` but the token ids and masks, which stay on the host: the
+    /// model lays out positions from them there and uploads them itself without waiting.
+    /// From pinned host memory the copies are asynchronous on the current stream, which
+    /// orders them before the kernels that read them.
     pub fn to_device(self, device: Device) -> Self {
-        self.map(|t| {
+        let move_to_device = |t: Tensor| {
             if t.device() == device {
                 t
             } else {
                 t.to_device_(device, t.kind(), true, false)
             }
-        })
+        };
+        self.map(move_to_device, |t| t)
     }
 
     /// Every tensor in page-locked host memory, so copies to `device` (a GPU) can overlap.
     pub fn pinned(self, device: Device) -> Self {
-        self.map(|t| t.pin_memory(device))
+        let pin = |t: Tensor| t.pin_memory(device);
+        self.map(pin, pin)
     }
 
-    fn map(self, f: impl Fn(Tensor) -> Tensor) -> Self {
+    /// `f` over the batch's tensors, `tokens` over its token ids and masks.
+    fn map(self, f: impl Fn(Tensor) -> Tensor, tokens: impl Fn(Tensor) -> Tensor) -> Self {
         let multimodal = |b: MultimodalBatch| MultimodalBatch {
-            input_ids: f(b.input_ids),
-            attention_mask: f(b.attention_mask),
+            input_ids: tokens(b.input_ids),
+            attention_mask: tokens(b.attention_mask),
             pixel_values: b.pixel_values.map(&f),
             image_grid_thw: b.image_grid_thw,
         };

@@ -1,0 +1,45 @@
+//! Host-to-device copies that do not make the host wait for the GPU.
+//!
+//! A blocking copy from host memory (`Tensor::to_device`) returns only once the device has
+//! run everything queued before it. Inside a training step that stalls the host, which then
+//! cannot queue the next kernels while the GPU works, and it is a sync a CUDA graph capture
+//! refuses. From page-locked memory the copy is asynchronous on the current stream, ordered
+//! before the kernels that read it, and the caching host allocator keeps the buffer until
+//! the copy has run.
+
+use tch::{Device, Tensor};
+
+/// `host` on `device`, copied without waiting when `device` is a GPU (through a page-locked
+/// buffer unless `host` already is one). On the CPU, or already on `device`, it is `host`.
+pub fn upload(host: &Tensor, device: Device) -> Tensor {
+    if host.device() == device {
+        return host.shallow_clone();
+    }
+    if !device.is_cuda() || host.device() != Device::Cpu {
+        return host.to_device(device);
+    }
+    let pinned = if host.is_pinned(device) {
+        host.shallow_clone()
+    } else {
+        host.pin_memory(device)
+    };
+    pinned.to_device_(device, host.kind(), true, false)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_upload_holds_the_host_values() {
+        let host = Tensor::from_slice(&[3i64, 1, 4, 1, 5]).view([1, 5]);
+        let device = if tch::Cuda::is_available() {
+            Device::Cuda(0)
+        } else {
+            Device::Cpu
+        };
+        let copied = upload(&host, device);
+        assert_eq!(copied.device(), device);
+        assert!(copied.to_device(Device::Cpu).equal(&host));
+    }
+}
