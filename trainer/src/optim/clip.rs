@@ -35,18 +35,51 @@ pub fn clip_grad_norm<'a>(
     params: impl IntoIterator<Item = &'a Tensor>,
     max_norm: f64,
 ) -> Result<GradNorm, OptimError> {
+    match clip_grad_norm_on_device(params, max_norm)? {
+        Some(clip) => clip.read(),
+        None => Ok(GradNorm {
+            total_norm: 0.0,
+            clipped: false,
+        }),
+    }
+}
+
+/// What [`clip_grad_norm_on_device`] measured, still on the gradients' device: reading it
+/// makes the host wait, so a training step reads it with its losses in one transfer.
+#[derive(Debug)]
+pub struct DeviceGradNorm {
+    /// The global norm before clipping, an fp32 scalar.
+    pub total: Tensor,
+    /// The factor the gradients were multiplied by (1 when not clipped or not finite).
+    pub coef: Tensor,
+}
+
+impl DeviceGradNorm {
+    /// The norm and whether it clipped, read back to the host.
+    pub fn read(&self) -> Result<GradNorm, OptimError> {
+        Ok(GradNorm {
+            total_norm: self.total.f_double_value(&[])?,
+            clipped: self.coef.f_double_value(&[])? < 1.0,
+        })
+    }
+}
+
+/// [`clip_grad_norm`] without reading anything back: the scale is applied on the device
+/// whatever the norm (exactly 1, a no-op, when it is below `max_norm` or not finite). None
+/// when no parameter has a gradient.
+pub fn clip_grad_norm_on_device<'a>(
+    params: impl IntoIterator<Item = &'a Tensor>,
+    max_norm: f64,
+) -> Result<Option<DeviceGradNorm>, OptimError> {
     let grads: Vec<Tensor> = params
         .into_iter()
         .map(Tensor::grad)
         .filter(Tensor::defined)
         .collect();
     let Some(first) = grads.first() else {
-        return Ok(GradNorm {
-            total_norm: 0.0,
-            clipped: false,
-        });
+        return Ok(None);
     };
-    scale_to_norm(&grads, max_norm, first.device().is_cuda())
+    scale_to_norm(&grads, max_norm, first.device().is_cuda()).map(Some)
 }
 
 /// Measures the global norm of `grads` and scales them in place to at most `max_norm`,
@@ -56,7 +89,7 @@ fn scale_to_norm(
     grads: &[Tensor],
     max_norm: f64,
     multi_tensor: bool,
-) -> Result<GradNorm, OptimError> {
+) -> Result<DeviceGradNorm, OptimError> {
     let refs: Vec<&Tensor> = grads.iter().collect();
     let norms = if multi_tensor {
         foreach_norm_f32(&refs)?
@@ -68,13 +101,6 @@ fn scale_to_norm(
             .collect::<Result<Vec<_>, OptimError>>()?
     };
     let total = Tensor::f_stack(&norms, 0)?.f_norm()?;
-    let total_norm = total.f_double_value(&[])?;
-    if !total_norm.is_finite() {
-        return Ok(GradNorm {
-            total_norm,
-            clipped: false,
-        });
-    }
     // torch evaluates `max_norm / (total + 1e-6)` as `reciprocal(total + 1e-6) * max_norm` in
     // the norm's dtype; doing the same keeps clipped gradients bit-identical to torch's.
     let coef = total
@@ -82,24 +108,19 @@ fn scale_to_norm(
         .f_reciprocal()?
         .f_mul_scalar(max_norm)?
         .f_clamp_max(1.0)?;
-    let clipped = coef.f_double_value(&[])? < 1.0;
-    // Multiplying by exactly 1 when not clipping is a no-op, as in torch; skip the work.
-    if clipped {
-        let _guard = tch::no_grad_guard();
-        if multi_tensor {
-            foreach_mul_tensor_(&refs, &coef)?;
-        } else {
-            for grad in grads {
-                let _ = grad
-                    .shallow_clone()
-                    .f_mul_(&coef.f_to_device(grad.device())?)?;
-            }
+    // A non-finite norm leaves the gradients as they are (the caller skips the step).
+    let coef = coef.f_where_self(&total.f_isfinite()?, &total.f_ones_like()?)?;
+    let _guard = tch::no_grad_guard();
+    if multi_tensor {
+        foreach_mul_tensor_(&refs, &coef)?;
+    } else {
+        for grad in grads {
+            let _ = grad
+                .shallow_clone()
+                .f_mul_(&coef.f_to_device(grad.device())?)?;
         }
     }
-    Ok(GradNorm {
-        total_norm,
-        clipped,
-    })
+    Ok(DeviceGradNorm { total, coef })
 }
 
 fn tensor_norm(grad: &Tensor) -> Result<Tensor, OptimError> {
@@ -160,7 +181,7 @@ mod tests {
             let (per_tensor, multi) = (make(), make());
             let a = clip_grad_norm(&per_tensor, 1.3).unwrap();
             let grads: Vec<Tensor> = multi.iter().map(Tensor::grad).collect();
-            let b = scale_to_norm(&grads, 1.3, true).unwrap();
+            let b = scale_to_norm(&grads, 1.3, true).unwrap().read().unwrap();
             assert_eq!(a, b, "{kind:?}");
             for (x, y) in per_tensor.iter().zip(&multi) {
                 assert!(x.grad().equal(&y.grad()), "{kind:?}");
@@ -168,8 +189,10 @@ mod tests {
         }
         let nan = [param_with_grad(&[f32::NAN, 1.0])];
         let grads: Vec<Tensor> = nan.iter().map(Tensor::grad).collect();
-        let norm = scale_to_norm(&grads, 1.0, true).unwrap();
+        let norm = scale_to_norm(&grads, 1.0, true).unwrap().read().unwrap();
         assert!(norm.total_norm.is_nan() && !norm.clipped);
+        let kept = Vec::<f32>::try_from(nan[0].grad()).unwrap();
+        assert!(kept[0].is_nan() && kept[1] == 1.0, "{kept:?}");
     }
 
     #[test]

@@ -31,7 +31,7 @@ pub mod schedule;
 mod torch_parity;
 
 pub use adamw::{AdamW, AdamWConfig, ParamGroup};
-pub use clip::{GradNorm, clip_grad_norm};
+pub use clip::{DeviceGradNorm, GradNorm, clip_grad_norm, clip_grad_norm_on_device};
 pub use schedule::LrSchedule;
 
 /// An error configuring the optimizer or restoring its state. Each names the setting, group or

@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use serde::{Deserialize, Serialize};
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use super::config::{DataConfig, DynamicsTokenGroup, Precision, TrainConfig};
 use super::flops::BatchShape;
@@ -22,7 +22,9 @@ use super::prefetch::DataPipeline;
 use super::store_source::StoreSource;
 use crate::baselines::{BaselineBatchBuilder, BaselinePolicy, PolicyKind};
 use crate::checkpoint::{Checkpoint, CheckpointRoot};
-use crate::optim::{AdamW, LrSchedule, ParamGroup, clip_grad_norm};
+use crate::optim::{
+    AdamW, DeviceGradNorm, GradNorm, LrSchedule, ParamGroup, clip_grad_norm_on_device,
+};
 use crate::preprocess::{ImageProcessorConfig, PixelStage, QwenTokenizer, bpe, smart_resize};
 use crate::qwen3_5::Qwen3_5Config;
 use crate::qwen3_5::checkpointing::Recompute;
@@ -315,9 +317,10 @@ impl Trainer {
             .collect();
         self.sync.all_reduce_mean(&grads)?;
         self.mark("all_reduce");
-        let grad_norm = clip_grad_norm(self.optimizer.params(), self.config.optim.grad_clip_norm)?;
-
-        let loss_total = losses.total.double_value(&[]);
+        let clip =
+            clip_grad_norm_on_device(self.optimizer.params(), self.config.optim.grad_clip_norm)?;
+        let read = read_step_values(&losses, clip.as_ref())?;
+        let (loss_total, grad_norm) = (read.losses.total, read.grad_norm);
         let skipped = !(loss_total.is_finite() && grad_norm.is_finite());
         if skipped {
             self.skipped_steps += 1;
@@ -346,9 +349,9 @@ impl Trainer {
         self.step += 1;
         let metrics = StepMetrics {
             step: self.step,
-            loss_act: losses.act.double_value(&[]),
-            loss_geo: losses.geo.as_ref().map(|l| l.double_value(&[])),
-            loss_pred: losses.pred.as_ref().map(|l| l.double_value(&[])),
+            loss_act: read.losses.act,
+            loss_geo: read.losses.geo,
+            loss_pred: read.losses.pred,
             loss_total,
             grad_norm: grad_norm.total_norm,
             lr: self
@@ -865,6 +868,59 @@ pub fn baseline_parameter_groups(policy: &BaselinePolicy, config: &TrainConfig) 
 }
 
 /// Ends `phase` of the step when the benchmark times phases.
+/// A step's losses and gradient norm on the host.
+struct StepValues {
+    losses: LossValues,
+    grad_norm: GradNorm,
+}
+
+/// The losses' values, as [`Losses`] holds them on the device.
+struct LossValues {
+    total: f64,
+    act: f64,
+    geo: Option<f64>,
+    pred: Option<f64>,
+}
+
+/// Reads a step's losses and gradient norm back in one transfer: the step's one host sync
+/// (each value read on its own would make the host wait for the GPU once more).
+fn read_step_values(losses: &Losses, clip: Option<&DeviceGradNorm>) -> anyhow::Result<StepValues> {
+    let scalar = |t: &Tensor| t.detach().to_kind(Kind::Double).reshape([1]);
+    let mut values = vec![scalar(&losses.total), scalar(&losses.act)];
+    values.extend(losses.geo.iter().chain(&losses.pred).map(scalar));
+    if let Some(clip) = clip {
+        values.extend([scalar(&clip.total), scalar(&clip.coef)]);
+    }
+    let read = Vec::<f64>::try_from(Tensor::cat(&values, 0))?;
+    let mut next = read.into_iter();
+    let mut take = || next.next().expect("one value a tensor above");
+    let (total, act) = (take(), take());
+    let geo = losses.geo.as_ref().map(|_| take());
+    let pred = losses.pred.as_ref().map(|_| take());
+    let grad_norm = match clip {
+        Some(_) => {
+            let total_norm = take();
+            GradNorm {
+                total_norm,
+                clipped: take() < 1.0,
+            }
+        }
+        None => GradNorm {
+            total_norm: 0.0,
+            clipped: false,
+        },
+    };
+    Ok(StepValues {
+        losses: LossValues {
+            total,
+            act,
+            geo,
+            pred,
+        },
+        grad_norm,
+    })
+}
+
 fn mark(phases: &mut Option<PhaseTimer>, phase: &'static str) {
     if let Some(timer) = phases {
         timer.mark(phase);
