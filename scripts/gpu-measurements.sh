@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # Every GPU figure the open issues ask for, in one run on a GPU machine, stage by stage:
 #
-#   ladder   a rung of the replication ladder first (scripts/gpu-ladder.sh, configured by its
-#            own variables: RUNGS, SYNTH_ARGS, ...), within LADDER_LIMIT_S (470), with the
-#            binaries of LADDER_BIN (default BIN_DIR); its results go to PACK_TO itself
 #   bench    the full-size training step: ours at BENCH_BATCHES (12,16) with activation
 #            checkpointing BENCH_CHECKPOINTING (off,decoder), batch 32 with it on unless
 #            BENCH_B32=0, then the PyTorch reference at 12 and 16
 #            (bench/pytorch_reference/sgwam_step.py) unless BENCH_TORCH=0, same card; each
 #            configuration's phases carry their host syncs per step
+#   ladder   a rung of the replication ladder (scripts/gpu-ladder.sh, configured by its own
+#            variables: RUNGS, SYNTH_ARGS, ...), within LADDER_LIMIT_S (470) or what is left,
+#            with the binaries of LADDER_BIN (default BIN_DIR); it packs into PACK_TO itself
 #   teacher  our VGGT-1B teacher against the official implementation (#5), batches 8 and 32
 #            (scripts/teacher-gpu-bench.sh)
 #   rep      the ablation replication's training (#11): scripts/replicate-ablations.sh with
@@ -70,16 +70,6 @@ env_info() {
   echo "cores $(nproc)"
 }
 
-if [[ $stages == *,ladder,* ]]; then
-  log "ladder: ${RUNGS:-pixel_resnet}"
-  ladder_limit=${LADDER_LIMIT_S:-470}
-  mkdir -p "${PACK_TO:-$work}"
-  PACK_TO=${PACK_TO:-$work} timeout "$ladder_limit" scripts/gpu-ladder.sh "${LADDER_BIN:-$bin}" \
-    "$ladder_limit" >"$work/ladder.txt" 2>&1
-  log "ladder: rc=$?"
-  tail -12 "$work/ladder.txt"
-fi
-
 if [[ $stages == *,bench,* ]]; then
   out=$work/bench
   mkdir -p "$out"
@@ -103,6 +93,16 @@ if [[ $stages == *,bench,* ]]; then
   fi
   tail -30 "$out"/*.txt
   pack bench
+fi
+
+if [[ $stages == *,ladder,* ]]; then
+  log "ladder: ${RUNGS:-pixel_resnet}"
+  ladder_limit=$(within "${LADDER_LIMIT_S:-470}")
+  mkdir -p "${PACK_TO:-$work}"
+  PACK_TO=${PACK_TO:-$work} timeout "$ladder_limit" scripts/gpu-ladder.sh "${LADDER_BIN:-$bin}" \
+    "$ladder_limit" >"$work/ladder.txt" 2>&1
+  log "ladder: rc=$?"
+  tail -12 "$work/ladder.txt"
 fi
 
 if [[ $stages == *,teacher,* ]]; then

@@ -30,6 +30,7 @@ fn fixture_batch(dir: &Path) -> MultimodalBatch {
             .chunks(3)
             .map(|r| [r[0], r[1], r[2]])
             .collect::<Vec<GridThw>>(),
+        layout: None,
     }
 }
 

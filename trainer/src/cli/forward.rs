@@ -220,5 +220,6 @@ fn read_batch(path: &PathBuf) -> anyhow::Result<MultimodalBatch> {
         attention_mask: take("attention_mask")?.to_kind(Kind::Int64),
         pixel_values: Pixels::Patches(take("pixel_values")?),
         image_grid_thw,
+        layout: None,
     })
 }

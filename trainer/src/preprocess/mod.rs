@@ -190,6 +190,7 @@ fn assemble(
         attention_mask: Tensor::from_slice(&mask).view(shape),
         pixel_values,
         image_grid_thw: grids,
+        layout: None,
     })
 }
 

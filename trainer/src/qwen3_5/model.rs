@@ -3,12 +3,12 @@
 
 use std::path::Path;
 
-use tch::{Device, Kind, Tensor, nn};
+use tch::{Device, Tensor, nn};
 
 use super::checkpointing::Recompute;
 use super::config::Qwen3_5Config;
 use super::decoder::TextModel;
-use super::rope_index::rope_positions;
+use super::layout::{LayoutSpec, SequenceLayout};
 use super::upload::upload;
 use super::vision::{GridThw, VisionTower};
 use crate::error::ModelError;
@@ -27,6 +27,9 @@ pub struct MultimodalBatch {
     pub pixel_values: Pixels,
     /// One `(t, h, w)` per image.
     pub image_grid_thw: Vec<GridThw>,
+    /// The batch's positions and image layout, laid out on the host by whoever built it
+    /// (the training loader does); None: the model lays it out itself.
+    pub layout: Option<SequenceLayout>,
 }
 
 /// The embedded sequence the decoder runs on, before any appended tokens.
@@ -38,8 +41,8 @@ pub struct EmbeddedSequence {
     pub position_ids: Tensor,
     /// `[B, T]` int64, or `None` when nothing is padded.
     pub padding_mask: Option<Tensor>,
-    /// Per sequence, the position after its last token.
-    pub next_position: Vec<i64>,
+    /// `[B]` int64: per sequence, the position after its last token.
+    pub next_position: Tensor,
 }
 
 /// The Qwen3.5 vision-language backbone.
@@ -88,35 +91,19 @@ impl Qwen3_5Model {
         recompute: Option<&mut Recompute<'a>>,
     ) -> Result<EmbeddedSequence, ModelError> {
         let device = self.visual.device();
-        // The ids are read on the host (where the loader leaves them) to lay out positions
-        // and image slots, and uploaded without waiting: nothing here reads the device back.
-        let ids = to_rows(&batch.input_ids, "input_ids")?;
-        let mask = to_rows(&batch.attention_mask, "attention_mask")?;
+        let laid_out;
+        let layout = match &batch.layout {
+            Some(layout) => layout,
+            None => {
+                laid_out = SequenceLayout::of(batch, LayoutSpec::of(&self.config))?;
+                &laid_out
+            }
+        };
+        // Nothing below reads the device back: the ids were laid out on the host.
+        let layout = layout.to_device(device);
         let input_ids = upload(&batch.input_ids, device);
         let attention_mask = upload(&batch.attention_mask, device);
         let mut embeds = self.language_model.embed(&input_ids);
-        let image_slots: Vec<i64> = ids
-            .iter()
-            .flatten()
-            .enumerate()
-            .filter(|(_, id)| **id == self.config.image_token_id)
-            .map(|(slot, _)| slot as i64)
-            .collect();
-        let n_image_tokens = image_slots.len() as i64;
-        let merge = self.config.vision_config.spatial_merge_size;
-        let expected: i64 = batch
-            .image_grid_thw
-            .iter()
-            .map(|[t, h, w]| t * h * w / (merge * merge))
-            .sum();
-        if n_image_tokens != expected {
-            return Err(ModelError::Input {
-                name: "input_ids".into(),
-                message: format!(
-                    "{n_image_tokens} image tokens, but image_grid_thw describes {expected} merged patches"
-                ),
-            });
-        }
         if !batch.image_grid_thw.is_empty() {
             let patches =
                 batch
@@ -128,46 +115,21 @@ impl Qwen3_5Model {
                     })?;
             let image_embeds = self
                 .visual
-                .forward_with(&patches, &batch.image_grid_thw, recompute)
+                .forward_with(&patches, &layout.patches, recompute)
                 .to_kind(embeds.kind());
             // Image features fill the placeholders in reading order (masked_scatter's
-            // order), at slots known on the host: no count of the mask on the device.
+            // order), at slots laid out on the host.
             let (b, t, d) = embeds.size3()?;
-            let slots = upload(&Tensor::from_slice(&image_slots), device);
             embeds = embeds
                 .view([b * t, d])
-                .index_copy(0, &slots, &image_embeds)
+                .index_copy(0, &layout.image_slots, &image_embeds)
                 .view([b, t, d]);
         }
-        let positions = rope_positions(
-            &ids,
-            &mask,
-            &batch.image_grid_thw,
-            self.config.image_token_id,
-            merge,
-        )
-        .map_err(|message| ModelError::Input {
-            name: "image_grid_thw".into(),
-            message,
-        })?;
-        let (b, t) = (ids.len() as i64, ids.first().map_or(0, Vec::len) as i64);
-        let position_ids = upload(
-            &Tensor::stack(
-                &positions
-                    .axes
-                    .iter()
-                    .map(|axis| Tensor::from_slice(axis).view([b, t]))
-                    .collect::<Vec<_>>(),
-                0,
-            ),
-            device,
-        );
-        let padded = mask.iter().flatten().any(|&m| m == 0);
         Ok(EmbeddedSequence {
             embeds,
-            position_ids,
-            padding_mask: padded.then_some(attention_mask),
-            next_position: positions.next_position,
+            position_ids: layout.position_ids,
+            padding_mask: layout.padded.then_some(attention_mask),
+            next_position: layout.next_position,
         })
     }
 
@@ -188,29 +150,10 @@ pub fn is_ignored_checkpoint_tensor(name: &str) -> bool {
     name.starts_with("mtp.") || name == "lm_head.weight"
 }
 
-/// A `[B, T]` tensor's rows on the host (read back, and so waited for, if it is on a GPU).
-fn to_rows(tensor: &Tensor, name: &str) -> Result<Vec<Vec<i64>>, ModelError> {
-    let size = tensor.size();
-    if size.len() != 2 {
-        return Err(ModelError::Input {
-            name: name.into(),
-            message: format!("expected a [B, T] tensor, got shape {size:?}"),
-        });
-    }
-    let flat: Vec<i64> = Vec::<i64>::try_from(
-        tensor
-            .to_kind(Kind::Int64)
-            .to_device(Device::Cpu)
-            .flatten(0, -1),
-    )?;
-    Ok(flat
-        .chunks(size[1].max(1) as usize)
-        .map(<[i64]>::to_vec)
-        .collect())
-}
-
 #[cfg(test)]
 mod tests {
+    use tch::Kind;
+
     use super::*;
     use crate::preprocess::{self, ImageProcessorConfig, PromptSample, QwenTokenizer, RgbImage};
 
@@ -240,6 +183,7 @@ mod tests {
             ),
             pixel_values: batch.pixel_values.shallow_clone(),
             image_grid_thw: batch.image_grid_thw.clone(),
+            layout: None,
         }
     }
 

@@ -4,7 +4,7 @@
 use tch::{Device, Kind, Tensor};
 
 use super::config::Qwen3_5Config;
-use super::upload::upload;
+use super::upload::DeviceConstant;
 
 /// `cat(-x2, x1)` over the last dimension.
 pub fn rotate_half(xs: &Tensor) -> Tensor {
@@ -22,9 +22,10 @@ pub fn rotate_half(xs: &Tensor) -> Tensor {
 /// axis otherwise. For text all three axes are equal, which reduces to ordinary 1-D RoPE.
 #[derive(Debug)]
 pub struct TextRotaryEmbedding {
-    inv_freq: Vec<f32>,
-    /// Which position axis (0 = T, 1 = H, 2 = W) drives each frequency.
-    axis_of_frequency: Vec<i64>,
+    /// `[F]` fp32 inverse frequencies.
+    inv_freq: DeviceConstant,
+    /// `[F]` int64: which position axis (0 = T, 1 = H, 2 = W) drives each frequency.
+    axis_of_frequency: DeviceConstant,
 }
 
 impl TextRotaryEmbedding {
@@ -36,7 +37,7 @@ impl TextRotaryEmbedding {
             .map(|i| (1.0 / rope.rope_theta.powf(i as f64 / dim as f64)) as f32)
             .collect::<Vec<_>>();
         let n = inv_freq.len() as i64;
-        let axis_of_frequency = (0..n)
+        let axis_of_frequency: Vec<i64> = (0..n)
             .map(|f| {
                 if f % 3 == 1 && f < 3 * rope.mrope_section[1] {
                     1
@@ -48,8 +49,8 @@ impl TextRotaryEmbedding {
             })
             .collect();
         Self {
-            inv_freq,
-            axis_of_frequency,
+            inv_freq: DeviceConstant::new(Tensor::from_slice(&inv_freq)),
+            axis_of_frequency: DeviceConstant::new(Tensor::from_slice(&axis_of_frequency)),
         }
     }
 
@@ -57,16 +58,23 @@ impl TextRotaryEmbedding {
     /// `kind` (computed in fp32 first, as transformers does).
     pub fn cos_sin(&self, position_ids: &Tensor, kind: Kind) -> (Tensor, Tensor) {
         let device = position_ids.device();
-        let inv_freq = upload(&Tensor::from_slice(&self.inv_freq), device);
+        let inv_freq = self.inv_freq.on(device);
         // [3, B, T, F]
         let freqs = position_ids.to_kind(Kind::Float).unsqueeze(-1) * inv_freq;
         let size = freqs.size();
-        let axis = upload(&Tensor::from_slice(&self.axis_of_frequency), device)
+        let axis = self
+            .axis_of_frequency
+            .on(device)
             .view([1, 1, 1, -1])
             .expand([1, size[1], size[2], size[3]], false);
         let freqs = freqs.gather(0, &axis, false).squeeze_dim(0);
         let emb = Tensor::cat(&[&freqs, &freqs], -1);
         (emb.cos().to_kind(kind), emb.sin().to_kind(kind))
+    }
+
+    /// `[F]` inverse frequencies on the host.
+    pub fn inv_freq(&self) -> Tensor {
+        self.inv_freq.on(Device::Cpu)
     }
 }
 
@@ -95,24 +103,26 @@ pub fn apply_partial_rotary(
 /// half the column, and the angles rotate the whole head dimension.
 #[derive(Debug)]
 pub struct VisionRotaryEmbedding {
-    inv_freq: Vec<f32>,
+    /// `[F]` fp32 inverse frequencies.
+    inv_freq: DeviceConstant,
 }
 
 impl VisionRotaryEmbedding {
     pub fn new(head_dim: i64, theta: f64) -> Self {
         let spatial_dim = head_dim / 2;
-        let inv_freq = (0..spatial_dim)
+        let inv_freq: Vec<f32> = (0..spatial_dim)
             .step_by(2)
             .map(|i| (1.0 / theta.powf(i as f64 / spatial_dim as f64)) as f32)
             .collect();
-        Self { inv_freq }
+        Self {
+            inv_freq: DeviceConstant::new(Tensor::from_slice(&inv_freq)),
+        }
     }
 
-    /// `rows`, `cols`: the patch coordinates `[N]`. Returns fp32 `(cos, sin)`, `[N, head_dim]`.
-    pub fn cos_sin(&self, rows: &[i64], cols: &[i64], device: Device) -> (Tensor, Tensor) {
-        let inv_freq = upload(&Tensor::from_slice(&self.inv_freq), device);
-        let rows = upload(&Tensor::from_slice(rows), device).to_kind(Kind::Float);
-        let cols = upload(&Tensor::from_slice(cols), device).to_kind(Kind::Float);
+    /// `rows`, `cols`: the fp32 patch coordinates `[N]`. Returns fp32 `(cos, sin)`,
+    /// `[N, head_dim]`, on their device.
+    pub fn cos_sin(&self, rows: &Tensor, cols: &Tensor) -> (Tensor, Tensor) {
+        let inv_freq = self.inv_freq.on(rows.device());
         let freq_h = rows.unsqueeze(-1) * &inv_freq;
         let freq_w = cols.unsqueeze(-1) * &inv_freq;
         let hw = Tensor::cat(&[freq_h, freq_w], -1);
@@ -186,13 +196,10 @@ mod tests {
     #[test]
     fn the_0p8b_layout_interleaves_h_and_w() {
         let rope = TextRotaryEmbedding::new(&Qwen3_5Config::qwen3_5_0p8b());
-        assert_eq!(rope.inv_freq.len(), 32);
-        let h: Vec<i64> = (0..32)
-            .filter(|&f| rope.axis_of_frequency[f as usize] == 1)
-            .collect();
-        let w: Vec<i64> = (0..32)
-            .filter(|&f| rope.axis_of_frequency[f as usize] == 2)
-            .collect();
+        assert_eq!(rope.inv_freq().size(), [32]);
+        let axis = Vec::<i64>::try_from(rope.axis_of_frequency.on(Device::Cpu)).unwrap();
+        let h: Vec<i64> = (0..32).filter(|&f| axis[f as usize] == 1).collect();
+        let w: Vec<i64> = (0..32).filter(|&f| axis[f as usize] == 2).collect();
         assert_eq!(h, (1..33).step_by(3).collect::<Vec<_>>());
         assert_eq!(w, (2..30).step_by(3).collect::<Vec<_>>());
         assert_eq!(h.len(), 11);
@@ -206,7 +213,7 @@ mod tests {
             .view([1, 1, 5])
             .expand([3, 1, 5], false);
         let (cos, _) = rope.cos_sin(&positions, Kind::Float);
-        let inv = Tensor::from_slice(&rope.inv_freq);
+        let inv = rope.inv_freq();
         let expected = (Tensor::arange(5, (Kind::Float, Device::Cpu)).unsqueeze(-1) * inv).cos();
         let expected = Tensor::cat(&[&expected, &expected], -1).unsqueeze(0);
         assert!(cos.allclose(&expected, 1e-6, 1e-6, false));

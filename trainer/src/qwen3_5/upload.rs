@@ -7,6 +7,8 @@
 //! before the kernels that read it, and the caching host allocator keeps the buffer until
 //! the copy has run.
 
+use std::sync::Mutex;
+
 use tch::{Device, Tensor};
 
 /// `host` on `device`, copied without waiting when `device` is a GPU (through a page-locked
@@ -24,6 +26,39 @@ pub fn upload(host: &Tensor, device: Device) -> Tensor {
         host.pin_memory(device)
     };
     pinned.to_device_(device, host.kind(), true, false)
+}
+
+/// A host constant (rotary frequencies, say) that a forward pass reads on its device: uploaded
+/// on first use there and reused, so later passes copy nothing.
+#[derive(Debug)]
+pub struct DeviceConstant {
+    host: Tensor,
+    on_device: Mutex<Option<Tensor>>,
+}
+
+impl DeviceConstant {
+    pub fn new(host: Tensor) -> Self {
+        Self {
+            host,
+            on_device: Mutex::new(None),
+        }
+    }
+
+    /// The constant on `device` (the last device asked for is kept).
+    pub fn on(&self, device: Device) -> Tensor {
+        if device == Device::Cpu {
+            return self.host.shallow_clone();
+        }
+        let mut cached = self.on_device.lock().unwrap_or_else(|e| e.into_inner());
+        match &*cached {
+            Some(tensor) if tensor.device() == device => tensor.shallow_clone(),
+            _ => {
+                let tensor = upload(&self.host, device);
+                *cached = Some(tensor.shallow_clone());
+                tensor
+            }
+        }
+    }
 }
 
 #[cfg(test)]

@@ -32,6 +32,73 @@ pub fn merge_window_coordinates(grid: GridThw, merge: i64) -> (Vec<i64>, Vec<i64
     (rows, cols)
 }
 
+/// Where each patch of a set of images sits: its coordinates (for the 2-D rotary), its four
+/// taps into the learned position grid, and the attention segments (one per frame). It
+/// depends only on the images' grids, so it is laid out on the host with the batch and
+/// travels to the device with it; the forward pass then uploads nothing.
+#[derive(Debug)]
+pub struct PatchLayout {
+    /// `[N]` fp32 patch rows and columns in merge-window order.
+    pub rows: Tensor,
+    pub cols: Tensor,
+    /// `[4 N]` int64 flat indices into the position grid.
+    pub taps: Tensor,
+    /// `[N, 4, 1]` fp32 bilinear weights of the taps.
+    pub tap_weights: Tensor,
+    /// Patch count of each frame, which attends only within itself.
+    pub segments: Vec<i64>,
+}
+
+impl PatchLayout {
+    /// The layout of `grids` for a tower with merge size `merge` and a `grid_side`-square
+    /// learned position grid.
+    pub fn of(grids: &[GridThw], merge: i64, grid_side: i64) -> Self {
+        let (mut rows, mut cols, mut taps, mut weights, mut segments) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for &grid in grids {
+            let [t, h, w] = grid;
+            let (image_rows, image_cols) = merge_window_coordinates(grid, merge);
+            for (&row, &col) in image_rows.iter().zip(&image_cols) {
+                let (index, weight) = bilinear_taps(row, col, h, w, grid_side);
+                taps.extend_from_slice(&index);
+                weights.extend_from_slice(&weight);
+            }
+            rows.extend(image_rows.into_iter().map(|r| r as f32));
+            cols.extend(image_cols.into_iter().map(|c| c as f32));
+            segments.extend(std::iter::repeat_n(h * w, t as usize));
+        }
+        Self {
+            rows: Tensor::from_slice(&rows),
+            cols: Tensor::from_slice(&cols),
+            taps: Tensor::from_slice(&taps),
+            tap_weights: Tensor::from_slice(&weights).view([-1, 4, 1]),
+            segments,
+        }
+    }
+
+    /// The layout on `device`, uploaded without waiting.
+    pub fn to_device(&self, device: Device) -> Self {
+        Self {
+            rows: upload(&self.rows, device),
+            cols: upload(&self.cols, device),
+            taps: upload(&self.taps, device),
+            tap_weights: upload(&self.tap_weights, device),
+            segments: self.segments.clone(),
+        }
+    }
+
+    /// Each tensor through `f` (pinning, moving).
+    pub fn map(self, f: impl Fn(Tensor) -> Tensor) -> Self {
+        Self {
+            rows: f(self.rows),
+            cols: f(self.cols),
+            taps: f(self.taps),
+            tap_weights: f(self.tap_weights),
+            segments: self.segments,
+        }
+    }
+}
+
 /// Bilinear (align-corners) taps into the square `side × side` learned position grid for a
 /// patch at `(row, col)` of an `h × w` grid: 4 flat indices and their weights, computed in fp32
 /// exactly as `F.interpolate(mode="bilinear", align_corners=True)` would.
@@ -275,33 +342,36 @@ impl VisionTower {
     /// `pixel_values`: `[N, C·T_p·p·p]` patches as the processor emits them; `grids`: one
     /// `(t, h, w)` per image, in order. Returns merged tokens `[N / m², out_hidden_size]`.
     pub fn forward(&self, pixel_values: &Tensor, grids: &[GridThw]) -> Tensor {
-        self.forward_with(pixel_values, grids, None)
+        let layout = self.patch_layout(grids).to_device(pixel_values.device());
+        self.forward_with(pixel_values, &layout, None)
     }
 
-    /// [`Self::forward`], recomputing the blocks in the backward pass when `recompute` is
-    /// given (activation checkpointing, one block at a time).
+    /// [`Self::forward`] over a [`PatchLayout`] already on the patches' device, recomputing
+    /// the blocks in the backward pass when `recompute` is given (activation checkpointing,
+    /// one block at a time).
     pub fn forward_with<'a>(
         &'a self,
         pixel_values: &Tensor,
-        grids: &[GridThw],
+        layout: &PatchLayout,
         recompute: Option<&mut Recompute<'a>>,
     ) -> Tensor {
-        let device = pixel_values.device();
         let kind = self.patch_weight.kind();
         let weight = self.patch_weight.reshape([self.hidden_size, -1]);
         let mut hidden = pixel_values
             .to_kind(kind)
             .linear(&weight, Some(&self.patch_bias));
 
-        let (rows, cols, taps, tap_weights, segments) = self.patch_layout(grids);
-        let taps = upload(&Tensor::from_slice(&taps), device);
-        let tap_weights = upload(&Tensor::from_slice(&tap_weights), device).view([-1, 4, 1]);
-        let n = rows.len() as i64;
-        let positions = (self.pos_embed.index_select(0, &taps).view([n, 4, -1]) * tap_weights)
+        let n = layout.rows.size()[0];
+        let positions = (self
+            .pos_embed
+            .index_select(0, &layout.taps)
+            .view([n, 4, -1])
+            * &layout.tap_weights)
             .sum_dim_intlist(1, false, None);
         hidden = hidden + positions.to_kind(kind);
 
-        let (cos, sin) = self.rotary.cos_sin(&rows, &cols, device);
+        let (cos, sin) = self.rotary.cos_sin(&layout.rows, &layout.cols);
+        let segments = layout.segments.clone();
         hidden = match recompute {
             Some(recompute) => {
                 let blocks = &self.blocks;
@@ -324,27 +394,9 @@ impl VisionTower {
             .forward(&self.merger_fc1.forward(&merged).gelu("none"))
     }
 
-    /// Per-patch coordinates, position-grid taps and attention segments of a set of images.
-    #[allow(clippy::type_complexity)]
-    fn patch_layout(
-        &self,
-        grids: &[GridThw],
-    ) -> (Vec<i64>, Vec<i64>, Vec<i64>, Vec<f32>, Vec<i64>) {
-        let (mut rows, mut cols, mut taps, mut weights, mut segments) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for &grid in grids {
-            let [t, h, w] = grid;
-            let (image_rows, image_cols) = merge_window_coordinates(grid, self.merge);
-            for (&row, &col) in image_rows.iter().zip(&image_cols) {
-                let (index, weight) = bilinear_taps(row, col, h, w, self.grid_side);
-                taps.extend_from_slice(&index);
-                weights.extend_from_slice(&weight);
-            }
-            rows.extend(image_rows);
-            cols.extend(image_cols);
-            segments.extend(std::iter::repeat_n(h * w, t as usize));
-        }
-        (rows, cols, taps, weights, segments)
+    /// The [`PatchLayout`] of a set of images, on the host.
+    pub fn patch_layout(&self, grids: &[GridThw]) -> PatchLayout {
+        PatchLayout::of(grids, self.merge, self.grid_side)
     }
 
     /// The device of the tower's parameters.

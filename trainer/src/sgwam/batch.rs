@@ -10,6 +10,7 @@ use crate::preprocess::{
     self, ImageProcessorConfig, PaddingSide, PixelStage, PromptSample, QwenTokenizer, RgbImage,
 };
 use crate::qwen3_5::MultimodalBatch;
+use crate::qwen3_5::layout::{LayoutSpec, SequenceLayout};
 
 /// One decoded training sample (what the data loader hands the trainer).
 #[derive(Debug, Clone)]
@@ -40,6 +41,9 @@ pub struct BatchBuilder {
     pub tokenizer: QwenTokenizer,
     pub image_config: ImageProcessorConfig,
     pub image_token_id: i64,
+    /// What the batch's positions and image layout depend on: laid out here, off the
+    /// training thread, so the forward pass reads nothing back from the device.
+    pub layout: LayoutSpec,
     pub teacher_dim: i64,
     /// Where the views become patches: on the host, or on the training device.
     pub pixel_stage: PixelStage,
@@ -65,8 +69,8 @@ impl BatchBuilder {
             .iter()
             .map(|s| [s.future_main_image.clone(), s.future_wrist_image.clone()])
             .collect();
-        let current = self.multimodal(&current_views, samples)?;
-        let future = self.multimodal(&future_views, samples)?;
+        let current = self.laid_out(self.multimodal(&current_views, samples)?)?;
+        let future = self.laid_out(self.multimodal(&future_views, samples)?)?;
         if current.input_ids.size() != future.input_ids.size() {
             return Err(ModelError::Input {
                 name: "future images".into(),
@@ -93,6 +97,14 @@ impl BatchBuilder {
             noise_seeds: samples.iter().map(|s| (s.noise_seed >> 1) as i64).collect(),
         };
         Ok(batch.to_device(device))
+    }
+
+    fn laid_out(&self, batch: MultimodalBatch) -> Result<MultimodalBatch, ModelError> {
+        let layout = SequenceLayout::of(&batch, self.layout)?;
+        Ok(MultimodalBatch {
+            layout: Some(layout),
+            ..batch
+        })
     }
 
     fn multimodal(
@@ -258,6 +270,7 @@ impl TrainingBatch {
             attention_mask: tokens(b.attention_mask),
             pixel_values: b.pixel_values.map(&f),
             image_grid_thw: b.image_grid_thw,
+            layout: b.layout.map(|layout| layout.map(&f)),
         };
         Self {
             current: multimodal(self.current),

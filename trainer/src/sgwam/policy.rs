@@ -12,7 +12,6 @@ use super::geometry::{GeometryProjector, geometry_loss};
 use super::world_predictor::{ActionEncoder, PredictionProjector, WorldPredictor, prediction_loss};
 use crate::error::ModelError;
 use crate::qwen3_5::checkpointing::{ActivationCheckpointing, Recompute};
-use crate::qwen3_5::upload::upload;
 use crate::qwen3_5::{MultimodalBatch, Qwen3_5Config, Qwen3_5Model, is_ignored_checkpoint_tensor};
 use crate::weights::load_checkpoint_with_prefix;
 
@@ -95,7 +94,7 @@ pub fn encode_checkpointed<'a>(
         .unsqueeze(0)
         .expand([b, nq, d], false);
     let embeds = Tensor::cat(&[&sequence.embeds, &appended], 1);
-    let next = upload(&Tensor::from_slice(&sequence.next_position), device);
+    let next = &sequence.next_position;
     let offsets = Tensor::arange(nq, (Kind::Int64, device));
     let token_positions = (next.unsqueeze(1) + offsets.unsqueeze(0))
         .unsqueeze(0)

@@ -31,6 +31,7 @@ fn batch_for(policy: &SgWamPolicy, samples: &[TrainingSample]) -> TrainingBatch 
         tokenizer: QwenTokenizer::byte_level(),
         image_config: ImageProcessorConfig::default(),
         image_token_id: policy.backbone.image_token_id,
+        layout: crate::qwen3_5::layout::LayoutSpec::of(&policy.backbone),
         teacher_dim: policy.config.geometry.teacher_dim,
         pixel_stage: crate::preprocess::PixelStage::Host,
     };
@@ -188,7 +189,8 @@ fn dynamics_tokens_follow_the_prompt_with_continuing_positions() {
         .max()
         .double_value(&[]);
     assert!(delta > 1e-4, "dynamics tokens ignore the images");
-    assert!(sequence.next_position.iter().all(|&p| p > 0));
+    let next = Vec::<i64>::try_from(&sequence.next_position).unwrap();
+    assert!(next.iter().all(|&p| p > 0));
 }
 
 #[test]

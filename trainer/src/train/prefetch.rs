@@ -287,6 +287,10 @@ mod tests {
             tokenizer: QwenTokenizer::byte_level(),
             image_config: ImageProcessorConfig::default(),
             image_token_id: crate::preprocess::byte_tokenizer::IMAGE_PAD_ID,
+            layout: crate::qwen3_5::layout::LayoutSpec {
+                image_token_id: crate::preprocess::byte_tokenizer::IMAGE_PAD_ID,
+                ..crate::qwen3_5::layout::LayoutSpec::of(&crate::qwen3_5::Qwen3_5Config::tiny())
+            },
             teacher_dim: 16,
             pixel_stage: crate::preprocess::PixelStage::Host,
         };

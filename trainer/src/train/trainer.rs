@@ -28,6 +28,7 @@ use crate::optim::{
 use crate::preprocess::{ImageProcessorConfig, PixelStage, QwenTokenizer, bpe, smart_resize};
 use crate::qwen3_5::Qwen3_5Config;
 use crate::qwen3_5::checkpointing::Recompute;
+use crate::qwen3_5::layout::LayoutSpec;
 use crate::sgwam::batch::{BatchBuilder, TrainingSample};
 use crate::sgwam::config::TokenizerConfig;
 use crate::sgwam::policy::{ACTION_EXPERT, DYNAMICS_TOKENS, VLM};
@@ -592,6 +593,7 @@ fn builder_with(
         tokenizer,
         image_config: ImageProcessorConfig::default(),
         image_token_id: policy.backbone.image_token_id,
+        layout: LayoutSpec::of(&policy.backbone),
         teacher_dim: config.model.geometry.teacher_dim,
         pixel_stage: PixelStage::for_device(policy.vs.device(), config.train.preprocess_on_device),
     }
