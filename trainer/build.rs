@@ -3,6 +3,7 @@ include!("../build-support/link_libtorch.rs");
 fn main() {
     link_libtorch();
     compile_aten_ext();
+    compile_cuda_graph();
 }
 
 /// Compiles `csrc/aten_ext.cpp` (the ATen functions tch does not bind: fused AdamW,
@@ -26,4 +27,56 @@ fn compile_aten_ext() {
         .flag("-DGLOG_USE_GLOG_EXPORT")
         .file("csrc/aten_ext.cpp")
         .compile("sgwam_aten_ext");
+}
+
+/// Compiles `csrc/cuda_graph.cpp` (CUDA graphs) where libtorch has CUDA and the CUDA
+/// runtime's headers are found whole (the torch wheel's `nvidia` packages with
+/// `nvidia-cuda-crt`, which scripts/requirements.txt pins, or `CUDA_HOME`), and sets
+/// `cfg(sgwam_cuda)`; elsewhere the Rust side reports that the build has no CUDA.
+fn compile_cuda_graph() {
+    println!("cargo:rerun-if-changed=csrc/cuda_graph.cpp");
+    println!("cargo:rerun-if-env-changed=CUDA_HOME");
+    println!("cargo::rustc-check-cfg=cfg(sgwam_cuda)");
+    let Ok(lib_dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
+        return;
+    };
+    let lib = std::path::Path::new(&lib_dir);
+    if !lib.join("libtorch_cuda.so").exists() {
+        return;
+    }
+    let root = lib.parent().expect("the libtorch lib folder has a parent");
+    // `.venv/torch` links to the torch package; the CUDA headers sit beside it.
+    let package = std::fs::canonicalize(root).unwrap_or_else(|_| root.to_path_buf());
+    let site_packages = package.parent().map(std::path::Path::to_path_buf);
+    let candidates = site_packages
+        .iter()
+        .flat_map(|dir| {
+            ["nvidia/cu13/include", "nvidia/cuda_runtime/include"].map(|sub| dir.join(sub))
+        })
+        .chain(
+            std::env::var("CUDA_HOME")
+                .ok()
+                .map(|home| std::path::Path::new(&home).join("include")),
+        );
+    let Some(cuda_include) = candidates.into_iter().find(|dir| {
+        dir.join("cuda_runtime_api.h").exists() && dir.join("crt/host_config.h").exists()
+    }) else {
+        println!("cargo:warning=libtorch has CUDA but no CUDA headers were found: no CUDA graphs");
+        return;
+    };
+    cc::Build::new()
+        .cpp(true)
+        .pic(true)
+        .warnings(false)
+        .include(root.join("include"))
+        .include(root.join("include/torch/csrc/api/include"))
+        .include(cuda_include)
+        .flag("-std=c++17")
+        .flag("-D_GLIBCXX_USE_CXX11_ABI=1")
+        .flag("-DGLOG_USE_GLOG_EXPORT")
+        .file("csrc/cuda_graph.cpp")
+        .compile("sgwam_cuda_graph");
+    println!("cargo:rustc-link-lib=dylib=torch_cuda");
+    println!("cargo:rustc-link-lib=dylib=c10_cuda");
+    println!("cargo:rustc-cfg=sgwam_cuda");
 }

@@ -22,7 +22,8 @@
 //! - [`serving`]: the deployed policy from a checkpoint or an export: training preprocessing
 //!   in, action chunks in the store's units out.
 //! - [`aten_ext`]: ATen functions tch does not bind (fused AdamW, `_foreach_*`, allocator
-//!   counters), compiled from `csrc/aten_ext.cpp`.
+//!   counters, CUDA sync accounting), compiled from `csrc/aten_ext.cpp`.
+//! - [`cuda_graph`]: CUDA graphs (`csrc/cuda_graph.cpp`, built where libtorch has CUDA).
 //! - [`error`]: [`ModelError`], which names the file, key or tensor at fault.
 
 // `a += b` on a tch tensor is the in-place `add_`, which autograd may forbid or which would
@@ -33,6 +34,7 @@ pub mod aten_ext;
 pub mod baselines;
 pub mod checkpoint;
 pub mod collective;
+pub mod cuda_graph;
 pub mod error;
 pub mod optim;
 pub mod preprocess;

@@ -1,0 +1,91 @@
+// CUDA graphs: at::cuda::CUDAGraph, which tch does not bind. Work is captured once on a side
+// stream (capture refuses the default stream), as torch.cuda.graph does, and replayed with
+// one launch instead of one per kernel.
+//
+// Compiled only where libtorch has CUDA (see build.rs). Streams and events go through c10's
+// device-generic interfaces, so nothing here calls the CUDA runtime itself: libtorch_cuda
+// and libc10_cuda do, and this code needs their symbols only.
+
+#include <ATen/cuda/CUDAGraph.h>
+#include <c10/core/Event.h>
+#include <c10/core/StreamGuard.h>
+#include <c10/cuda/CUDAStream.h>
+
+#include <cstdio>
+#include <exception>
+#include <memory>
+#include <optional>
+
+namespace {
+
+int report(const std::exception& e, char* err, size_t err_len) {
+  if (err_len > 0) std::snprintf(err, err_len, "%s", e.what());
+  return 1;
+}
+
+// Orders everything queued on `before` ahead of what is queued on `after` from now on.
+void order(const c10::Stream& before, const c10::Stream& after) {
+  c10::Event event(c10::DeviceType::CUDA);
+  event.record(before);
+  event.block(after);
+}
+
+struct Graph {
+  explicit Graph(c10::DeviceIndex device)
+      : outer(c10::cuda::getCurrentCUDAStream(device).unwrap()),
+        side(c10::cuda::getStreamFromPool(false, device).unwrap()) {}
+
+  at::cuda::CUDAGraph graph;
+  c10::Stream outer;
+  c10::Stream side;
+  std::optional<c10::StreamGuard> capturing;
+};
+
+}  // namespace
+
+extern "C" {
+
+// Starts capturing the calling thread's work on `device` into a new graph; returns it, or
+// null with the reason in `err`. Thread-local capture: other threads (the data loader
+// pinning host memory) keep working meanwhile.
+void* sgwam_cuda_graph_begin(int device, char* err, size_t err_len) {
+  try {
+    auto graph = std::make_unique<Graph>(static_cast<c10::DeviceIndex>(device));
+    order(graph->outer, graph->side);
+    graph->capturing.emplace(graph->side);
+    graph->graph.capture_begin({0, 0}, cudaStreamCaptureModeThreadLocal);
+    return graph.release();
+  } catch (const std::exception& e) {
+    report(e, err, err_len);
+    return nullptr;
+  }
+}
+
+// Ends the capture (also after a failure inside it, which this then reports) and puts the
+// calling thread back on the stream it was on.
+int sgwam_cuda_graph_end(void* handle, char* err, size_t err_len) {
+  auto* graph = static_cast<Graph*>(handle);
+  try {
+    graph->graph.capture_end();
+    graph->capturing.reset();
+    order(graph->side, graph->outer);
+    return 0;
+  } catch (const std::exception& e) {
+    graph->capturing.reset();
+    return report(e, err, err_len);
+  }
+}
+
+// Launches the captured work on the current stream.
+int sgwam_cuda_graph_replay(void* handle, char* err, size_t err_len) {
+  try {
+    static_cast<Graph*>(handle)->graph.replay();
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+void sgwam_cuda_graph_free(void* handle) { delete static_cast<Graph*>(handle); }
+
+}  // extern "C"
