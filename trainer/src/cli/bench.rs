@@ -156,6 +156,7 @@ fn measure(
     }
     let phases = trainer.phases.take().expect("set above").means();
     let syncs = count_host_syncs(&mut trainer, device)?;
+    let ema_graph = ema_forward_graph(&mut trainer, device, args.steps)?;
     let shape = trainer.last_batch_shape.context("no step ran")?;
     let flops = step_flops(&config.model, shape)?;
     let model_s: f64 = phases
@@ -181,6 +182,7 @@ fn measure(
         "samples_per_s": batch as f64 / step_s,
         "phases_s": phases,
         "host_syncs_per_step": syncs,
+        "ema_forward_graph": ema_graph,
         "model_step_s": model_s,
         "model_samples_per_s": batch as f64 / model_s,
         "flops_per_step": flops.step(),
@@ -222,6 +224,63 @@ fn count_host_syncs(
     Ok(syncs)
 }
 
+/// The EMA target pass (no gradient) of one batch, eager against replayed from a CUDA graph
+/// captured once: how much of that pass is the host's launch cost, and whether the replay
+/// computes what the eager pass does. None off CUDA, for a baseline, or without the world
+/// model (no EMA pass); a failed capture is reported in the line, not fatal.
+fn ema_forward_graph(
+    trainer: &mut Trainer,
+    device: Device,
+    repeats: u64,
+) -> anyhow::Result<Option<serde_json::Value>> {
+    use sgwam_trainer::cuda_graph::CudaGraph;
+    use sgwam_trainer::train::model::{ModelBatch, Policy};
+
+    if !device.is_cuda() {
+        return Ok(None);
+    }
+    let ModelBatch::SgWam(batch) = trainer.next_batch()? else {
+        return Ok(None);
+    };
+    let Policy::SgWam(policy) = &trainer.policy else {
+        return Ok(None);
+    };
+    let pass = || tch::no_grad(|| policy.ema_targets(&batch));
+    let Some(eager) = pass()? else {
+        return Ok(None);
+    };
+    let time = |run: &dyn Fn() -> anyhow::Result<()>| -> anyhow::Result<f64> {
+        run()?;
+        synchronize(device);
+        let started = Instant::now();
+        for _ in 0..repeats.max(1) {
+            run()?;
+        }
+        synchronize(device);
+        Ok(started.elapsed().as_secs_f64() / repeats.max(1) as f64)
+    };
+    let eager_s = time(&|| pass().map(|_| ()).map_err(Into::into))?;
+    let captured = CudaGraph::capture(device, pass);
+    let (graph, replayed) = match captured {
+        Ok((graph, Ok(Some(replayed)))) => (graph, replayed),
+        Ok((_, Ok(None))) => return Ok(None),
+        Ok((_, Err(error))) => return Ok(Some(json!({"error": error.to_string()}))),
+        Err(error) => return Ok(Some(json!({"error": error.to_string()}))),
+    };
+    let replay_s = time(&|| graph.replay().map_err(Into::into))?;
+    let max_abs_diff = (&replayed - &eager)
+        .abs()
+        .max()
+        .to_kind(tch::Kind::Double)
+        .double_value(&[]);
+    Ok(Some(json!({
+        "eager_s": eager_s,
+        "replay_s": replay_s,
+        "speedup": eager_s / replay_s,
+        "max_abs_diff_vs_eager": max_abs_diff,
+    })))
+}
+
 fn print_table(line: &serde_json::Value) {
     eprintln!(
         "batch {} (checkpointing {}): {:.2} samples/s end to end ({:.1} ms/step); model step {:.1} ms, {:.1} TFLOP/s, MFU {:.1}%; memory {:.1} GiB used, peak allocated {:.1} GiB, peak reserved {:.1} GiB",
@@ -243,17 +302,31 @@ fn print_table(line: &serde_json::Value) {
             .unwrap_or(0.0),
         100.0 * line["gated_delta_net_time_share"].as_f64().unwrap_or(0.0),
     );
+    let syncs = |phase: &str| match line["host_syncs_per_step"][phase].as_f64() {
+        Some(count) => format!(", {count} host syncs"),
+        None => String::new(),
+    };
     for phase in PHASES {
         eprintln!(
-            "  {phase:>14}: {:8.2} ms, {} host syncs",
+            "  {phase:>14}: {:8.2} ms{}",
             1e3 * line["phases_s"][phase].as_f64().unwrap_or(0.0),
-            line["host_syncs_per_step"][phase]
+            syncs(phase)
         );
     }
-    eprintln!(
-        "  {:>14}: {} host syncs",
-        BETWEEN_STEPS, line["host_syncs_per_step"][BETWEEN_STEPS]
-    );
+    if !line["host_syncs_per_step"].is_null() {
+        eprintln!("  {BETWEEN_STEPS:>14}: {}", syncs(BETWEEN_STEPS));
+    }
+    let graph = &line["ema_forward_graph"];
+    if !graph.is_null() {
+        eprintln!(
+            "  EMA forward: eager {:.1} ms, CUDA graph replay {:.1} ms ({:.2}x), max |diff| {:.2e} {}",
+            1e3 * graph["eager_s"].as_f64().unwrap_or(f64::NAN),
+            1e3 * graph["replay_s"].as_f64().unwrap_or(f64::NAN),
+            graph["speedup"].as_f64().unwrap_or(f64::NAN),
+            graph["max_abs_diff_vs_eager"].as_f64().unwrap_or(f64::NAN),
+            graph["error"].as_str().unwrap_or(""),
+        );
+    }
 }
 
 /// The time the step spends in its Gated DeltaNet layers, measured on one layer of the

@@ -8,7 +8,6 @@ use tch::{Device, Kind, Tensor};
 
 use crate::error::ModelError;
 use crate::qwen3_5::GridThw;
-use crate::qwen3_5::upload::upload;
 
 /// The processor settings of Qwen3.5's `preprocessor_config.json`.
 #[derive(Debug, Clone, PartialEq)]
@@ -241,9 +240,10 @@ fn patches_of(pixels: &Tensor, config: &ImageProcessorConfig) -> Result<(Tensor,
     let (height, width) = processed_size(size[2], size[3], config)?;
     let resized = resize(pixels, height, width);
     let device = pixels.device();
+    // Filled on the device: no host buffer to copy from, so the pass stays capturable.
     let channel_values = |values: [f64; 3]| {
-        let values = Tensor::from_slice(&values.map(|v| (v * 255.0) as f32));
-        upload(&values, device).view([1, 3, 1, 1])
+        let channels = values.map(|v| Tensor::full([1], v * 255.0, (Kind::Float, device)));
+        Tensor::cat(&channels, 0).view([1, 3, 1, 1])
     };
     let (mean, std) = (
         channel_values(config.image_mean),

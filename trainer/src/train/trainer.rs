@@ -289,6 +289,12 @@ impl Trainer {
         }
     }
 
+    /// The next batch of the data pipeline, on the training device, outside any step (for
+    /// the benchmark's checks of one pass).
+    pub fn next_batch(&mut self) -> anyhow::Result<ModelBatch> {
+        Ok(self.data.next_batch()?.0)
+    }
+
     /// Optimizer steps completed (skipped steps included).
     pub fn step(&self) -> u64 {
         self.step
