@@ -4,8 +4,9 @@
 #   bench    the full-size training step: ours at BENCH_BATCHES (12,16) with activation
 #            checkpointing BENCH_CHECKPOINTING (off,decoder), batch 32 with it on unless
 #            BENCH_B32=0, then the PyTorch reference at 12 and 16
-#            (bench/pytorch_reference/sgwam_step.py) unless BENCH_TORCH=0, same card; each
-#            configuration's phases carry their host syncs per step
+#            (bench/pytorch_reference/sgwam_step.py, BENCH_TORCH_BATCHES) unless BENCH_TORCH=0,
+#            same card; each configuration's phases carry their host syncs per step, and
+#            its EMA pass is also timed replayed from a CUDA graph
 #   ladder   a rung of the replication ladder (scripts/gpu-ladder.sh, configured by its own
 #            variables: RUNGS, SYNTH_ARGS, ...), within LADDER_LIMIT_S (470) or what is left,
 #            with the binaries of LADDER_BIN (default BIN_DIR); it packs into PACK_TO itself
@@ -88,7 +89,7 @@ if [[ $stages == *,bench,* ]]; then
   if [ "${BENCH_TORCH:-1}" = 1 ]; then
     log "bench: PyTorch reference"
     timeout "$(within $((limit * 30 / 100)))" python3 bench/pytorch_reference/sgwam_step.py --device cuda --dtype bf16 \
-      --batch 12 16 --warmup 2 --steps 4 --instruction-tokens 47 --json-out "$out/torch.json" >"$out/torch.txt" 2>&1
+      --batch ${BENCH_TORCH_BATCHES:-12 16} --warmup 2 --steps 4 --instruction-tokens 47 --json-out "$out/torch.json" >"$out/torch.txt" 2>&1
     echo "rc=$?" >>"$out/torch.txt"
   fi
   tail -30 "$out"/*.txt
