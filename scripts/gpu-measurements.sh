@@ -92,7 +92,7 @@ if [[ $stages == *,bench,* ]]; then
       --batch ${BENCH_TORCH_BATCHES:-12 16} --warmup 2 --steps 4 --instruction-tokens 47 --json-out "$out/torch.json" >"$out/torch.txt" 2>&1
     echo "rc=$?" >>"$out/torch.txt"
   fi
-  tail -30 "$out"/*.txt
+  tail -n 30 "$out"/*.txt
   pack bench
 fi
 

@@ -171,6 +171,26 @@ int sgwam_cuda_memory_stats(int device, int reset_peak, int64_t* out, char* err,
   }
 }
 
+// `self` in page-locked memory of the accelerator's host allocator, and whether it is: the
+// overloads without a device (tch passes one, which torch 2.11 warns about on every call).
+int sgwam_pin_memory(at::Tensor* self, at::Tensor** out, char* err, size_t err_len) {
+  try {
+    *out = new at::Tensor(self->pin_memory());
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+int sgwam_is_pinned(at::Tensor* self, int* out, char* err, size_t err_len) {
+  try {
+    *out = self->is_pinned() ? 1 : 0;
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
 // Sets c10's CUDA sync-debug mode (0 off, 1 warn, 2 error) and, from warn on, counts the
 // sync warnings raised on the calling thread (c10's warning handler is per thread).
 int sgwam_cuda_sync_debug(int mode, char* err, size_t err_len) {

@@ -82,6 +82,18 @@ unsafe extern "C" {
         err_len: usize,
     ) -> c_int;
     fn sgwam_cuda_sync_debug(mode: c_int, err: *mut c_char, err_len: usize) -> c_int;
+    fn sgwam_pin_memory(
+        tensor: *const C_tensor,
+        out: *mut *mut C_tensor,
+        err: *mut c_char,
+        err_len: usize,
+    ) -> c_int;
+    fn sgwam_is_pinned(
+        tensor: *const C_tensor,
+        out: *mut c_int,
+        err: *mut c_char,
+        err_len: usize,
+    ) -> c_int;
     fn sgwam_cuda_syncs_take() -> i64;
 }
 
@@ -238,6 +250,25 @@ pub fn cuda_memory_stats(index: usize, reset_peak: bool) -> Result<CudaMemorySta
     })
 }
 
+/// `tensor` (on the host) in page-locked memory, so copies to a GPU need not wait: tch's
+/// `pin_memory` passes a device, which torch deprecates with a warning on every call.
+pub fn pin_memory(tensor: &Tensor) -> Result<Tensor, AtenError> {
+    let mut out = std::ptr::null_mut();
+    checked("pin_memory", |err, len| unsafe {
+        sgwam_pin_memory(tensor.as_ptr(), &mut out, err, len)
+    })?;
+    Ok(unsafe { Tensor::from_ptr(out) })
+}
+
+/// Whether `tensor` is in page-locked host memory.
+pub fn is_pinned(tensor: &Tensor) -> Result<bool, AtenError> {
+    let mut out: c_int = 0;
+    checked("is_pinned", |err, len| unsafe {
+        sgwam_is_pinned(tensor.as_ptr(), &mut out, err, len)
+    })?;
+    Ok(out != 0)
+}
+
 /// c10's CUDA sync-debug modes (`torch.cuda.set_sync_debug_mode`): what an operation that
 /// makes the host wait for the GPU (a device-to-host read, a copy from pageable memory, a
 /// stream synchronize) does besides waiting.
@@ -373,5 +404,17 @@ mod tests {
         cuda_sync_debug(SyncDebug::Off).unwrap();
         let _ = y.double_value(&[]);
         assert_eq!(cuda_syncs_take(), 0);
+    }
+
+    /// Host memory starts pageable; pinned (where there is a GPU to pin for) it says so.
+    #[test]
+    fn pinning_is_reported_by_the_tensor() {
+        let host = Tensor::ones([8], (Kind::Float, Device::Cpu));
+        assert!(!is_pinned(&host).unwrap());
+        if tch::Cuda::is_available() {
+            let pinned = pin_memory(&host).unwrap();
+            assert!(is_pinned(&pinned).unwrap());
+            assert!(pinned.equal(&host));
+        }
     }
 }

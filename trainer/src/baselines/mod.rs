@@ -232,7 +232,7 @@ impl BaselineBatch {
 
     /// Every tensor in page-locked host memory.
     pub fn pinned(self, device: Device) -> Self {
-        let f = |t: Tensor| t.pin_memory(device);
+        let f = |t: Tensor| crate::qwen3_5::upload::pinned(t, device);
         Self {
             inputs: self.inputs.map(f),
             actions: f(self.actions),

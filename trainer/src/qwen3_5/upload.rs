@@ -20,12 +20,19 @@ pub fn upload(host: &Tensor, device: Device) -> Tensor {
     if !device.is_cuda() || host.device() != Device::Cpu {
         return host.to_device(device);
     }
-    let pinned = if host.is_pinned(device) {
-        host.shallow_clone()
-    } else {
-        host.pin_memory(device)
-    };
-    pinned.to_device_(device, host.kind(), true, false)
+    pinned(host.shallow_clone(), device).to_device_(device, host.kind(), true, false)
+}
+
+/// `host` in page-locked memory when `device` is a GPU (unchanged if it already is, or if
+/// the host allocator refuses, when copies from it merely wait); as it is otherwise.
+pub fn pinned(host: Tensor, device: Device) -> Tensor {
+    if !device.is_cuda() || host.device() != Device::Cpu {
+        return host;
+    }
+    match crate::aten_ext::is_pinned(&host) {
+        Ok(true) => host,
+        _ => crate::aten_ext::pin_memory(&host).unwrap_or(host),
+    }
 }
 
 /// A host constant (rotary frequencies, say) that a forward pass reads on its device: uploaded

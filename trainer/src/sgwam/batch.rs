@@ -11,6 +11,7 @@ use crate::preprocess::{
 };
 use crate::qwen3_5::MultimodalBatch;
 use crate::qwen3_5::layout::{LayoutSpec, SequenceLayout};
+use crate::qwen3_5::upload::pinned;
 
 /// One decoded training sample (what the data loader hands the trainer).
 #[derive(Debug, Clone)]
@@ -259,7 +260,7 @@ impl TrainingBatch {
 
     /// Every tensor in page-locked host memory, so copies to `device` (a GPU) can overlap.
     pub fn pinned(self, device: Device) -> Self {
-        let pin = |t: Tensor| t.pin_memory(device);
+        let pin = |t: Tensor| pinned(t, device);
         self.map(pin, pin)
     }
 
