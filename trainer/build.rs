@@ -16,7 +16,16 @@ fn compile_aten_ext() {
         .parent()
         .expect("the libtorch lib folder has a parent")
         .to_path_buf();
-    cc::Build::new()
+    against_libtorch(&root)
+        .file("csrc/aten_ext.cpp")
+        .compile("sgwam_aten_ext");
+}
+
+/// A C++ build against the libtorch under `root` with the flags torch-sys compiles its own
+/// C++ with.
+fn against_libtorch(root: &std::path::Path) -> cc::Build {
+    let mut build = cc::Build::new();
+    build
         .cpp(true)
         .pic(true)
         .warnings(false)
@@ -24,9 +33,8 @@ fn compile_aten_ext() {
         .include(root.join("include/torch/csrc/api/include"))
         .flag("-std=c++17")
         .flag("-D_GLIBCXX_USE_CXX11_ABI=1")
-        .flag("-DGLOG_USE_GLOG_EXPORT")
-        .file("csrc/aten_ext.cpp")
-        .compile("sgwam_aten_ext");
+        .flag("-DGLOG_USE_GLOG_EXPORT");
+    build
 }
 
 /// Compiles `csrc/cuda_graph.cpp` (CUDA graphs) where libtorch has CUDA and the CUDA
@@ -64,16 +72,8 @@ fn compile_cuda_graph() {
         println!("cargo:warning=libtorch has CUDA but no CUDA headers were found: no CUDA graphs");
         return;
     };
-    cc::Build::new()
-        .cpp(true)
-        .pic(true)
-        .warnings(false)
-        .include(root.join("include"))
-        .include(root.join("include/torch/csrc/api/include"))
+    against_libtorch(root)
         .include(cuda_include)
-        .flag("-std=c++17")
-        .flag("-D_GLIBCXX_USE_CXX11_ABI=1")
-        .flag("-DGLOG_USE_GLOG_EXPORT")
         .file("csrc/cuda_graph.cpp")
         .compile("sgwam_cuda_graph");
     println!("cargo:rustc-link-lib=dylib=torch_cuda");

@@ -44,6 +44,19 @@ pub struct RgbImage {
 }
 
 impl RgbImage {
+    /// A `side × side` test image whose bytes follow `seed`.
+    #[cfg(test)]
+    pub(crate) fn pattern(side: i64, seed: u8) -> Self {
+        let pixels = (0..side * side * 3)
+            .map(|i| ((i * 7 + seed as i64 * 31) % 251) as u8)
+            .collect();
+        Self {
+            height: side,
+            width: side,
+            pixels,
+        }
+    }
+
     /// Decodes a PNG or JPEG file, converting to RGB.
     pub fn open(path: &Path) -> Result<Self, ModelError> {
         let decoded = image::ImageReader::open(path)

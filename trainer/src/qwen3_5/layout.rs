@@ -159,20 +159,9 @@ mod tests {
     use crate::preprocess::{self, ImageProcessorConfig, PromptSample, QwenTokenizer, RgbImage};
     use crate::qwen3_5::Qwen3_5Model;
 
-    fn view(seed: u8) -> RgbImage {
-        let pixels = (0..64 * 64 * 3)
-            .map(|i| ((i * 5 + seed as usize * 17) % 251) as u8)
-            .collect();
-        RgbImage {
-            height: 64,
-            width: 64,
-            pixels,
-        }
-    }
-
     /// Two samples of different lengths (so one is padded), two views each.
     fn batch() -> MultimodalBatch {
-        let images = [view(1), view(2)];
+        let images = [RgbImage::pattern(64, 1), RgbImage::pattern(64, 2)];
         let prompts = [
             PromptSample {
                 images: &images,

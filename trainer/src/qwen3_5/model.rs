@@ -157,17 +157,6 @@ mod tests {
     use super::*;
     use crate::preprocess::{self, ImageProcessorConfig, PromptSample, QwenTokenizer, RgbImage};
 
-    fn view(seed: u8) -> RgbImage {
-        let pixels = (0..64 * 64 * 3)
-            .map(|i| ((i * 7 + seed as usize * 31) % 251) as u8)
-            .collect();
-        RgbImage {
-            height: 64,
-            width: 64,
-            pixels,
-        }
-    }
-
     /// Left-pads every sequence of `batch` by `pad` tokens.
     fn left_pad(batch: &MultimodalBatch, pad: i64, pad_id: i64) -> MultimodalBatch {
         let b = batch.input_ids.size()[0];
@@ -194,7 +183,7 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let model = Qwen3_5Model::new(&vs.root(), &config);
         let tokenizer = QwenTokenizer::byte_level();
-        let images = [view(1), view(2)];
+        let images = [RgbImage::pattern(64, 1), RgbImage::pattern(64, 2)];
         let short = PromptSample {
             images: &images,
             instruction: "stack the cups",
