@@ -39,7 +39,9 @@ pub fn run(args: DeltaRuleBenchArgs) -> anyhow::Result<()> {
         "gated delta rule, forward + backward, {:?} {:?}, batch {}, {} heads, d_k {}, d_v {}",
         device, kind, args.batch, args.heads, args.key_dim, args.value_dim
     );
-    println!("| tokens | 64-token chunks | one chunk of | one chunk | speed-up | max |diff| |");
+    println!(
+        "| tokens | 64-token chunks (solve alone) | one chunk of | one chunk (solve alone) | speed-up | max |diff| |"
+    );
     println!("|---|---|---|---|---|---|");
     for &seq in &args.seq {
         anyhow::ensure!(seq > 0, "--seq: lengths must be positive, got {seq}");
@@ -51,12 +53,13 @@ pub fn run(args: DeltaRuleBenchArgs) -> anyhow::Result<()> {
             value_dim: args.value_dim,
         };
         let row = compare_chunk_sizes(shape, kind, device, args.warmup, args.iterations);
-        let reference = format!("{:.3} ms", row.reference.ms);
+        let reference = format!("{:.3} ms ({:.3})", row.reference.ms, row.reference.solve_ms);
         match &row.chosen {
             Some(chosen) => println!(
-                "| {seq} | {reference} | {} | {:.3} ms | {:.2}x | {:.2e} |",
+                "| {seq} | {reference} | {} | {:.3} ms ({:.3}) | {:.2}x | {:.2e} |",
                 chosen.chunk_size,
                 chosen.ms,
+                chosen.solve_ms,
                 row.reference.ms / chosen.ms,
                 row.max_abs_diff
             ),

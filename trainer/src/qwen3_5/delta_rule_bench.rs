@@ -1,7 +1,9 @@
 //! Timing the chunked gated delta rule as one chunk ([`single_chunk_size`], what a GPU runs
 //! up to 256 tokens) against the 64-token chunks of transformers and
 //! flash-linear-attention, forward and backward, on random inputs of the layer's layout; and
-//! how far apart the two results are (they compute the same function).
+//! how far apart the two results are (they compute the same function). Beside each, the time
+//! of its triangular solve alone: the one step of the chunked form that is neither a matrix
+//! product nor elementwise, and what a fused kernel replaces by a blocked substitution.
 
 use std::time::Instant;
 
@@ -27,6 +29,9 @@ pub struct ChunkTiming {
     pub chunk_size: i64,
     /// Mean over the timed iterations, milliseconds.
     pub ms: f64,
+    /// The UT system's triangular solve alone at this chunk length (forward and backward,
+    /// in fp32 as the rule runs it), milliseconds.
+    pub solve_ms: f64,
 }
 
 /// The two chunk lengths at one shape, and how far apart their results are.
@@ -137,7 +142,56 @@ fn time(
     let ms = started.elapsed().as_secs_f64() * 1e3 / iterations.max(1) as f64;
     let mut results = vec![out.expect("at least one pass").to_kind(Kind::Float)];
     results.extend(inputs.iter().map(|x| x.grad().to_kind(Kind::Float)));
-    (ChunkTiming { chunk_size, ms }, results)
+    let [query, _, value, ..] = inputs;
+    let shape = (query.size(), value.size()[3]);
+    let solve_ms = time_solve(shape, chunk_size, device, warmup, iterations);
+    (
+        ChunkTiming {
+            chunk_size,
+            ms,
+            solve_ms,
+        },
+        results,
+    )
+}
+
+/// Forward + backward of the unit lower-triangular solve the chunked form runs once per
+/// pass (twice past one chunk), at its shape: `[B, H, N, C, C]` against `[B, H, N, C, d_v]`
+/// right-hand sides for `N` chunks of `C` tokens. `query` is `[B, T, H, d_k]`.
+fn time_solve(
+    (query, value_dim): (Vec<i64>, i64),
+    chunk_size: i64,
+    device: Device,
+    warmup: u32,
+    iterations: u32,
+) -> f64 {
+    let [batch, seq, heads, _] = query[..] else {
+        unreachable!("query is 4-D")
+    };
+    let chunks = (seq + chunk_size - 1) / chunk_size;
+    let options = (Kind::Float, device);
+    let system = (Tensor::randn([batch, heads, chunks, chunk_size, chunk_size], options) * 0.1)
+        .tril(-1)
+        .set_requires_grad(true);
+    let rhs = Tensor::randn([batch, heads, chunks, chunk_size, value_dim], options)
+        .set_requires_grad(true);
+    let pass = || {
+        system
+            .linalg_solve_triangular(&rhs, false, true, true)
+            .square()
+            .sum(Kind::Float)
+            .backward();
+    };
+    for _ in 0..warmup {
+        pass();
+    }
+    synchronize(device);
+    let started = Instant::now();
+    for _ in 0..iterations.max(1) {
+        pass();
+    }
+    synchronize(device);
+    started.elapsed().as_secs_f64() * 1e3 / iterations.max(1) as f64
 }
 
 #[cfg(test)]
@@ -158,6 +212,12 @@ mod tests {
         let chosen = comparison.chosen.expect("150 tokens are one chunk of 192");
         assert_eq!(chosen.chunk_size, 192);
         assert!(comparison.reference.ms > 0.0 && chosen.ms > 0.0);
+        for timing in [&comparison.reference, &chosen] {
+            assert!(
+                timing.solve_ms > 0.0 && timing.solve_ms.is_finite(),
+                "{timing:?}"
+            );
+        }
         assert!(
             comparison.max_abs_diff < 1e-3,
             "{}",
