@@ -22,6 +22,7 @@ use crate::checkpoint::{Checkpoint, LocalCopy, open_checkpoint};
 use crate::preprocess::{
     self, ImageProcessorConfig, PaddingSide, PixelStage, PromptSample, QwenTokenizer, RgbImage,
 };
+use crate::sgwam::action_expert::InferenceSettings;
 use crate::sgwam::policy::{DEPLOYED_BACKBONE_CONFIG, DEPLOYED_CONFIG, DEPLOYED_WEIGHTS};
 use crate::sgwam::{SgWamConfig, SgWamPolicy};
 use crate::train::TrainConfig;
@@ -293,20 +294,28 @@ impl ServedPolicy {
     }
 
     /// Steps per chunk (H).
-    /// Applies a `--noise-scale` flag: the scale of the noise every chunk is integrated from
-    /// (`None` keeps the checkpoint's `model.action_expert.inference_noise_scale`).
-    pub fn set_noise_scale_flag(&mut self, scale: Option<f64>) -> anyhow::Result<()> {
-        let Some(scale) = scale else { return Ok(()) };
+    /// Applies the `--noise-scale` and `--inference-steps` flags: how every chunk is
+    /// integrated (what is `None` keeps the checkpoint's `model.action_expert` value).
+    pub fn set_inference_flags(&mut self, settings: InferenceSettings) -> anyhow::Result<()> {
+        if settings.is_empty() {
+            return Ok(());
+        }
         match &mut self.policy {
             Policy::SgWam(policy) => policy
-                .set_inference_noise_scale(scale)
-                .map_err(|err| anyhow::anyhow!("--noise-scale: {err}"))?,
+                .set_inference(settings)
+                .map_err(|err| anyhow::anyhow!("--noise-scale / --inference-steps: {err}"))?,
             Policy::Baseline(_) => anyhow::bail!(
-                "--noise-scale: the {} baseline regresses its chunk; there is no noise to scale",
+                "--noise-scale / --inference-steps: the {} baseline regresses its chunk; there \
+                 is no flow to integrate",
                 self.model.kind.name()
             ),
         }
-        self.model.action_expert.inference_noise_scale = scale;
+        if let Some(scale) = settings.noise_scale {
+            self.model.action_expert.inference_noise_scale = scale;
+        }
+        if let Some(steps) = settings.steps {
+            self.model.action_expert.inference_steps = steps;
+        }
         Ok(())
     }
 

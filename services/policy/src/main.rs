@@ -14,6 +14,7 @@ use sgwam_policy::eval::{EvalConfig, evaluate, evaluate_expert};
 use sgwam_policy::perturb::Perturbation;
 use sgwam_policy::service::{PolicyDescription, PolicyServiceImpl, serve};
 use sgwam_trainer::serving::ServedPolicy;
+use sgwam_trainer::sgwam::action_expert::InferenceSettings;
 
 #[derive(Debug, Parser)]
 #[command(name = "sgwam-policy", about = "Serve or evaluate an SG-WAM policy")]
@@ -51,6 +52,10 @@ struct PolicyArgs {
     /// `model.action_expert.inference_noise_scale`, 1 = sample; 0 = one deterministic chunk).
     #[arg(long)]
     noise_scale: Option<f64>,
+    /// Euler steps from noise to the chunk (default: the checkpoint's
+    /// `model.action_expert.inference_steps`).
+    #[arg(long)]
+    inference_steps: Option<i64>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -130,6 +135,8 @@ struct EvalOutput<'a> {
     random_weights: bool,
     /// `model.action_expert.inference_noise_scale` of the evaluated policy (SG-WAM only).
     noise_scale: Option<f64>,
+    /// `model.action_expert.inference_steps` of the evaluated policy (SG-WAM only).
+    inference_steps: Option<i64>,
     #[serde(flatten)]
     report: &'a sgwam_policy::eval::EvalReport,
 }
@@ -158,7 +165,10 @@ fn load(args: &PolicyArgs, random_weights: bool) -> anyhow::Result<ServedPolicy>
     } else {
         ServedPolicy::load(&args.checkpoint, device, args.store.as_deref())?
     };
-    policy.set_noise_scale_flag(args.noise_scale)?;
+    policy.set_inference_flags(InferenceSettings {
+        noise_scale: args.noise_scale,
+        steps: args.inference_steps,
+    })?;
     Ok(policy)
 }
 
@@ -275,7 +285,15 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         .policy
         .sgwam()
         .map(|_| policy.model.action_expert.inference_noise_scale);
-    let sampling = noise_scale.map_or(String::new(), |s| format!(", noise scale {s}"));
+    let inference_steps = policy
+        .policy
+        .sgwam()
+        .map(|_| policy.model.action_expert.inference_steps);
+    let sampling = noise_scale
+        .zip(inference_steps)
+        .map_or(String::new(), |(s, n)| {
+            format!(", noise scale {s}, {n} Euler steps")
+        });
     let heading = format!(
         "{} ({}, step {}, {weights}{sampling}), {} episodes per task:",
         args.policy.checkpoint,
@@ -289,6 +307,7 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         step: policy.info.step,
         random_weights: args.random_weights,
         noise_scale,
+        inference_steps,
         report: &report,
     };
     write_report(&heading, &output, args.settings.out.as_deref())
@@ -312,6 +331,7 @@ fn run_eval_expert(settings: EvalSettings) -> anyhow::Result<()> {
         step: 0,
         random_weights: false,
         noise_scale: None,
+        inference_steps: None,
         report: &report,
     };
     write_report(&heading, &output, settings.out.as_deref())

@@ -52,7 +52,10 @@ pub fn run(uri: &str, device: Device, spec: &EvaluationSpec) -> anyhow::Result<E
     let mut policy = ServedPolicy::load(uri, device, None)
         .with_context(|| format!("loading the checkpoint {uri}"))?;
     policy
-        .set_noise_scale_flag(spec.noise_scale)
+        .set_inference_flags(sgwam_trainer::sgwam::action_expert::InferenceSettings {
+            noise_scale: spec.noise_scale,
+            steps: None,
+        })
         .context("evaluation.noise_scale")?;
     let tasks = config.suites.len() as u32 * config.tasks_per_suite.min(TASKS_PER_SUITE);
     let mut done = 0;

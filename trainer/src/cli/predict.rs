@@ -8,6 +8,7 @@ use clap::Args;
 
 use sgwam_trainer::preprocess::RgbImage;
 use sgwam_trainer::serving::{PolicyInput, ServedPolicy};
+use sgwam_trainer::sgwam::action_expert::InferenceSettings;
 
 use super::parse_device;
 
@@ -34,12 +35,19 @@ pub struct PredictArgs {
     /// `model.action_expert.inference_noise_scale`; 0 = one deterministic chunk).
     #[arg(long)]
     noise_scale: Option<f64>,
+    /// Euler steps from noise to the chunk (default: the checkpoint's
+    /// `model.action_expert.inference_steps`).
+    #[arg(long)]
+    inference_steps: Option<i64>,
 }
 
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
     let mut served = ServedPolicy::load(&args.checkpoint, device, args.store.as_deref())?;
-    served.set_noise_scale_flag(args.noise_scale)?;
+    served.set_inference_flags(InferenceSettings {
+        noise_scale: args.noise_scale,
+        steps: args.inference_steps,
+    })?;
     let images = args
         .images
         .iter()

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use clap::Args;
 
 use sgwam_trainer::checkpoint::open_checkpoint;
+use sgwam_trainer::sgwam::action_expert::InferenceSettings;
 use sgwam_trainer::train::probe::{ConditioningProbe, HeldOutStore};
 
 use super::parse_device;
@@ -33,6 +34,10 @@ pub struct ProbeArgs {
     /// `model.action_expert.inference_noise_scale`; 0 = one deterministic chunk).
     #[arg(long)]
     noise_scale: Option<f64>,
+    /// Euler steps from noise to the chunk (default: the checkpoint's
+    /// `model.action_expert.inference_steps`).
+    #[arg(long)]
+    inference_steps: Option<i64>,
     /// Also write the report as JSON here.
     #[arg(long)]
     json_out: Option<PathBuf>,
@@ -46,11 +51,12 @@ pub fn run(args: ProbeArgs) -> anyhow::Result<()> {
         teacher_cache: args.teacher_cache,
     });
     let mut probe = ConditioningProbe::with_data(&checkpoint, held_out, args.batch_size, device)?;
-    if let Some(scale) = args.noise_scale {
-        probe
-            .set_inference_noise_scale(scale)
-            .map_err(|err| anyhow::anyhow!("--noise-scale: {err}"))?;
-    }
+    probe
+        .set_inference(InferenceSettings {
+            noise_scale: args.noise_scale,
+            steps: args.inference_steps,
+        })
+        .map_err(|err| anyhow::anyhow!("--noise-scale / --inference-steps: {err}"))?;
     let report = probe.run(args.batches)?;
     println!("{}", report.table());
     if let Some(path) = &args.json_out {

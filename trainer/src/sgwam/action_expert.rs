@@ -11,6 +11,23 @@ use super::config::{ActionExpertConfig, TauSampling};
 use super::layers::{AdaptiveLayerNorm, FeedForward, MultiHeadAttention, sinusoidal_embedding};
 use crate::qwen3_5::upload::upload;
 
+/// How a deployed chunk is integrated, overriding the checkpoint's
+/// `model.action_expert.inference_noise_scale` and `inference_steps` where given (the
+/// `--noise-scale` and `--inference-steps` flags of the tools that act or probe).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct InferenceSettings {
+    /// Scale of the noise each chunk starts from: 1 samples, 0 is one deterministic chunk.
+    pub noise_scale: Option<f64>,
+    /// Euler steps from noise to actions.
+    pub steps: Option<i64>,
+}
+
+impl InferenceSettings {
+    pub fn is_empty(&self) -> bool {
+        self.noise_scale.is_none() && self.steps.is_none()
+    }
+}
+
 /// Width of the sinusoidal time features before the time MLP.
 const TIME_FEATURES: i64 = 256;
 /// τ ∈ [0, 1] is scaled to the [0, 1000] range diffusion time embeddings are tuned for.
@@ -134,9 +151,14 @@ impl ActionExpert {
             .forward(&(normed * (&modulation[0] + 1.0) + &modulation[1]))
     }
 
-    /// Sets the scale of the noise [`Self::sample`] starts from (an inference setting).
-    pub fn set_inference_noise_scale(&mut self, scale: f64) {
-        self.config.inference_noise_scale = scale;
+    /// Applies inference settings to [`Self::sample`] (the caller has checked them).
+    pub fn set_inference(&mut self, settings: InferenceSettings) {
+        if let Some(scale) = settings.noise_scale {
+            self.config.inference_noise_scale = scale;
+        }
+        if let Some(steps) = settings.steps {
+            self.config.inference_steps = steps;
+        }
     }
 
     /// Draws flow times `[B]` by the configured law.

@@ -5,7 +5,7 @@
 
 use tch::{Device, Kind, Tensor, nn};
 
-use super::action_expert::ActionExpert;
+use super::action_expert::{ActionExpert, InferenceSettings};
 use super::config::SgWamConfig;
 use super::ema::EmaTarget;
 use super::geometry::{GeometryProjector, geometry_loss};
@@ -353,14 +353,19 @@ impl SgWamPolicy {
         }
     }
 
-    /// Sets the scale of the noise the deployed policy's chunks are integrated from
-    /// (`model.action_expert.inference_noise_scale`); checked as the config checks it.
-    pub fn set_inference_noise_scale(&mut self, scale: f64) -> Result<(), ModelError> {
+    /// Sets how the deployed policy's chunks are integrated (the noise scale and the Euler
+    /// steps of `model.action_expert`); checked as the config checks them.
+    pub fn set_inference(&mut self, settings: InferenceSettings) -> Result<(), ModelError> {
         let mut config = self.config.clone();
-        config.action_expert.inference_noise_scale = scale;
+        if let Some(scale) = settings.noise_scale {
+            config.action_expert.inference_noise_scale = scale;
+        }
+        if let Some(steps) = settings.steps {
+            config.action_expert.inference_steps = steps;
+        }
         config.validate()?;
         self.config = config;
-        self.action_expert.set_inference_noise_scale(scale);
+        self.action_expert.set_inference(settings);
         Ok(())
     }
 

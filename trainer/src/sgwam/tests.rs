@@ -4,6 +4,7 @@ use std::collections::HashSet;
 
 use tch::{Device, Kind, Tensor};
 
+use super::action_expert::InferenceSettings;
 use super::batch::{BatchBuilder, TrainingSample};
 use super::config::SgWamConfig;
 use super::policy::{SgWamPolicy, TrainingBatch, encode_with_dynamics_tokens};
@@ -468,7 +469,7 @@ fn an_embedding_scale_for_a_pretrained_backbone_is_rejected_by_name() {
 }
 
 #[test]
-fn a_zero_noise_scale_integrates_one_chunk_from_the_centre_of_the_noise() {
+fn the_inference_settings_pick_the_noise_and_the_euler_steps_of_the_chunk() {
     let config = SgWamConfig::tiny();
     let mut policy = policy(&config);
     let batch = batch_for(&policy, &samples(&config, 2));
@@ -486,7 +487,12 @@ fn a_zero_noise_scale_integrates_one_chunk_from_the_centre_of_the_noise() {
             == 1
     );
 
-    policy.set_inference_noise_scale(0.0).unwrap();
+    policy
+        .set_inference(InferenceSettings {
+            noise_scale: Some(0.0),
+            steps: None,
+        })
+        .unwrap();
     let deterministic = chunk(&policy, 1);
     assert!(
         deterministic.equal(&chunk(&policy, 2)),
@@ -497,25 +503,45 @@ fn a_zero_noise_scale_integrates_one_chunk_from_the_centre_of_the_noise() {
         encode_with_dynamics_tokens(&policy.vlm, &policy.dynamics_tokens, &batch.current)
     })
     .unwrap();
+    let euler = |policy: &SgWamPolicy, steps: i64| {
+        let mut actions = Tensor::zeros([2, 8, 7], (Kind::Float, Device::Cpu));
+        tch::no_grad(|| {
+            for k in 0..steps {
+                let tau = Tensor::full([2], k as f64 / steps as f64, (Kind::Float, Device::Cpu));
+                actions = &actions
+                    + policy.action_expert.velocity(
+                        &actions,
+                        &tau,
+                        &context.hidden,
+                        context.mask.as_ref(),
+                    ) / steps as f64;
+            }
+        });
+        actions
+    };
     let steps = config.action_expert.inference_steps;
-    let mut actions = Tensor::zeros([2, 8, 7], (Kind::Float, Device::Cpu));
-    tch::no_grad(|| {
-        for k in 0..steps {
-            let tau = Tensor::full([2], k as f64 / steps as f64, (Kind::Float, Device::Cpu));
-            actions = &actions
-                + policy.action_expert.velocity(
-                    &actions,
-                    &tau,
-                    &context.hidden,
-                    context.mask.as_ref(),
-                ) / steps as f64;
-        }
-    });
-    let gap = (&actions - &deterministic).abs().max().double_value(&[]);
+    let gap = (euler(&policy, steps) - &deterministic)
+        .abs()
+        .max()
+        .double_value(&[]);
     assert!(gap < 1e-5, "{gap}");
+    // Fewer Euler steps are another integration of the same flow.
+    policy
+        .set_inference(InferenceSettings {
+            noise_scale: None,
+            steps: Some(3),
+        })
+        .unwrap();
+    let three = chunk(&policy, 1);
+    let gap = (euler(&policy, 3) - &three).abs().max().double_value(&[]);
+    assert!(gap < 1e-5, "{gap}");
+    assert!(!three.allclose(&deterministic, 1e-6, 1e-6, false));
 
     let err = policy
-        .set_inference_noise_scale(-0.5)
+        .set_inference(InferenceSettings {
+            noise_scale: Some(-0.5),
+            steps: None,
+        })
         .unwrap_err()
         .to_string();
     assert!(

@@ -278,9 +278,12 @@ impl ConditioningProbe {
         Self::new(checkpoint, source, batch_size, device)
     }
 
-    /// Sets the scale of the noise the sampled chunks start from.
-    pub fn set_inference_noise_scale(&mut self, scale: f64) -> Result<(), crate::ModelError> {
-        self.policy.set_inference_noise_scale(scale)
+    /// Sets how the sampled chunks are integrated (noise scale, Euler steps).
+    pub fn set_inference(
+        &mut self,
+        settings: crate::sgwam::action_expert::InferenceSettings,
+    ) -> Result<(), crate::ModelError> {
+        self.policy.set_inference(settings)
     }
 
     /// Scores `batches` batches under every [`Swap`].
