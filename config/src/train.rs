@@ -100,6 +100,10 @@ pub struct LoopConfig {
     /// same patches within two levels of 255 on under 1 % of values); false patchifies on the host, as the CPU
     /// always does.
     pub preprocess_on_device: bool,
+    /// Each batch's token sequences are left-padded to a multiple of this many tokens (1: to
+    /// the longest only). Batches then come in a few lengths instead of one per instruction
+    /// mix, so the device meets each shape's kernels once, as a CUDA graph's replays need.
+    pub pad_tokens_to_multiple: usize,
     /// Which activations the online forward keeps for the backward pass.
     pub activation_checkpointing: ActivationCheckpointing,
 }
@@ -152,6 +156,7 @@ impl Default for LoopConfig {
             precision: Precision::Fp32,
             prefetch_batches: 2,
             preprocess_on_device: true,
+            pad_tokens_to_multiple: 1,
             activation_checkpointing: ActivationCheckpointing::Off,
         }
     }
@@ -328,6 +333,12 @@ impl TrainConfig {
         if self.train.batch_size == 0 {
             return Err(invalid("train.batch_size", "must be at least 1".into()));
         }
+        if self.train.pad_tokens_to_multiple == 0 {
+            return Err(invalid(
+                "train.pad_tokens_to_multiple",
+                "must be at least 1 (1 pads to the longest sequence only)".into(),
+            ));
+        }
         if self.train.total_steps == 0 {
             return Err(invalid("train.total_steps", "must be at least 1".into()));
         }
@@ -449,6 +460,9 @@ mod tests {
         assert!(err.to_string().contains("optim.lr_vlm"), "{err}");
         let err = TrainConfig::from_yaml_str("train:\n  batch_size: 0\n").unwrap_err();
         assert!(err.to_string().contains("train.batch_size"), "{err}");
+        let err =
+            TrainConfig::from_yaml_str("train:\n  pad_tokens_to_multiple: 0\n").unwrap_err();
+        assert!(err.to_string().contains("train.pad_tokens_to_multiple"), "{err}");
     }
 
     #[test]

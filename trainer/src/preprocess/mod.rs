@@ -81,6 +81,19 @@ pub fn build_batch_with(
     padding: PaddingSide,
     stage: PixelStage,
 ) -> Result<MultimodalBatch, ModelError> {
+    build_batch_padded(samples, tokenizer, image_config, padding, stage, 1)
+}
+
+/// [`build_batch_with`], padding every sequence to the longest's length rounded up to a
+/// multiple of `pad_to_multiple` tokens (1: the longest's own length).
+pub fn build_batch_padded(
+    samples: &[PromptSample],
+    tokenizer: &QwenTokenizer,
+    image_config: &ImageProcessorConfig,
+    padding: PaddingSide,
+    stage: PixelStage,
+    pad_to_multiple: usize,
+) -> Result<MultimodalBatch, ModelError> {
     let merge_area = image_config.merge_size * image_config.merge_size;
     let images: Vec<&RgbImage> = samples.iter().flat_map(|s| s.images.iter()).collect();
     // Name the sample an image belongs to.
@@ -118,6 +131,7 @@ pub fn build_batch_with(
             samples,
             tokenizer,
             padding,
+            pad_to_multiple,
             pixels,
             vec![grid; images.len()],
             merge_area,
@@ -139,6 +153,7 @@ pub fn build_batch_with(
         samples,
         tokenizer,
         padding,
+        pad_to_multiple,
         Pixels::Patches(pixel_values),
         grids,
         merge_area,
@@ -150,6 +165,7 @@ fn assemble(
     samples: &[PromptSample],
     tokenizer: &QwenTokenizer,
     padding: PaddingSide,
+    pad_to_multiple: usize,
     pixel_values: Pixels,
     grids: Vec<GridThw>,
     merge_area: i64,
@@ -168,7 +184,14 @@ fn assemble(
         text.push_str(sample.instruction);
         sequences.push(tokenizer.encode(&text)?);
     }
-    let longest = sequences.iter().map(Vec::len).max().unwrap_or(0);
+    let multiple = pad_to_multiple.max(1);
+    let longest = sequences
+        .iter()
+        .map(Vec::len)
+        .max()
+        .unwrap_or(0)
+        .div_ceil(multiple)
+        * multiple;
     let mut ids = Vec::with_capacity(samples.len() * longest);
     let mut mask = Vec::with_capacity(samples.len() * longest);
     for sequence in &sequences {

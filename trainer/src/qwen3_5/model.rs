@@ -231,4 +231,52 @@ mod tests {
             "padding produced non-finite states"
         );
     }
+
+    #[test]
+    fn padding_to_a_multiple_lengthens_the_batch_and_leaves_token_states_unchanged() {
+        tch::manual_seed(0);
+        let config = Qwen3_5Config::tiny();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let model = Qwen3_5Model::new(&vs.root(), &config);
+        let images = [RgbImage::pattern(64, 3), RgbImage::pattern(64, 4)];
+        let samples = [
+            PromptSample {
+                images: &images,
+                instruction: "stack the cups",
+            },
+            PromptSample {
+                images: &images,
+                instruction: "open the drawer",
+            },
+        ];
+        let image_config = ImageProcessorConfig {
+            min_pixels: 64 * 64,
+            ..Default::default()
+        };
+        let build = |multiple| {
+            preprocess::build_batch_padded(
+                &samples,
+                &QwenTokenizer::byte_level(),
+                &image_config,
+                preprocess::PaddingSide::Left,
+                preprocess::PixelStage::Host,
+                multiple,
+            )
+            .unwrap()
+        };
+        let (longest, bucketed) = (build(1), build(64));
+        let (n, padded) = (longest.input_ids.size()[1], bucketed.input_ids.size()[1]);
+        assert_eq!(padded % 64, 0);
+        assert!(
+            padded >= n && padded < n + 64,
+            "{n} tokens padded to {padded}"
+        );
+        let reference = tch::no_grad(|| model.forward(&longest)).unwrap();
+        let states = tch::no_grad(|| model.forward(&bucketed)).unwrap();
+        let diff = (states.narrow(1, padded - n, n) - reference)
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(diff < 1e-4, "padding to 64 changed token states by {diff}");
+    }
 }

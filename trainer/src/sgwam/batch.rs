@@ -48,6 +48,8 @@ pub struct BatchBuilder {
     pub teacher_dim: i64,
     /// Where the views become patches: on the host, or on the training device.
     pub pixel_stage: PixelStage,
+    /// Sequences are left-padded to a multiple of this many tokens (`train.pad_tokens_to_multiple`).
+    pub pad_tokens_to_multiple: usize,
 }
 
 impl BatchBuilder {
@@ -121,12 +123,13 @@ impl BatchBuilder {
                 instruction: &sample.instruction,
             })
             .collect();
-        preprocess::build_batch_with(
+        preprocess::build_batch_padded(
             &prompts,
             &self.tokenizer,
             &self.image_config,
             PaddingSide::Left,
             self.pixel_stage,
+            self.pad_tokens_to_multiple,
         )
     }
 

@@ -35,6 +35,7 @@ fn batch_for(policy: &SgWamPolicy, samples: &[TrainingSample]) -> TrainingBatch 
         layout: crate::qwen3_5::layout::LayoutSpec::of(&policy.backbone),
         teacher_dim: policy.config.geometry.teacher_dim,
         pixel_stage: crate::preprocess::PixelStage::Host,
+        pad_tokens_to_multiple: 1,
     };
     builder.build(samples, Device::Cpu).unwrap()
 }

@@ -293,6 +293,7 @@ mod tests {
             },
             teacher_dim: 16,
             pixel_stage: crate::preprocess::PixelStage::Host,
+            pad_tokens_to_multiple: 1,
         };
         DataPipeline::new(
             source,

@@ -602,6 +602,7 @@ fn builder_with(
         layout: LayoutSpec::of(&policy.backbone),
         teacher_dim: config.model.geometry.teacher_dim,
         pixel_stage: PixelStage::for_device(policy.vs.device(), config.train.preprocess_on_device),
+        pad_tokens_to_multiple: config.train.pad_tokens_to_multiple,
     }
 }
 
