@@ -460,9 +460,11 @@ mod tests {
         assert!(err.to_string().contains("optim.lr_vlm"), "{err}");
         let err = TrainConfig::from_yaml_str("train:\n  batch_size: 0\n").unwrap_err();
         assert!(err.to_string().contains("train.batch_size"), "{err}");
-        let err =
-            TrainConfig::from_yaml_str("train:\n  pad_tokens_to_multiple: 0\n").unwrap_err();
-        assert!(err.to_string().contains("train.pad_tokens_to_multiple"), "{err}");
+        let err = TrainConfig::from_yaml_str("train:\n  pad_tokens_to_multiple: 0\n").unwrap_err();
+        assert!(
+            err.to_string().contains("train.pad_tokens_to_multiple"),
+            "{err}"
+        );
     }
 
     #[test]
