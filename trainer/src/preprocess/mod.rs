@@ -217,6 +217,30 @@ fn assemble(
     })
 }
 
+/// Two samples with the given instructions, each with the same two 64 x 64 test views,
+/// left-padded to a multiple of `pad_to_multiple` tokens (the byte tokenizer).
+#[cfg(test)]
+pub(crate) fn two_sample_batch(instructions: [&str; 2], pad_to_multiple: usize) -> MultimodalBatch {
+    let images = [RgbImage::pattern(64, 1), RgbImage::pattern(64, 2)];
+    let prompts = instructions.map(|instruction| PromptSample {
+        images: &images,
+        instruction,
+    });
+    let image_config = ImageProcessorConfig {
+        min_pixels: 64 * 64,
+        ..Default::default()
+    };
+    build_batch_padded(
+        &prompts,
+        &QwenTokenizer::byte_level(),
+        &image_config,
+        PaddingSide::Left,
+        PixelStage::Host,
+        pad_to_multiple,
+    )
+    .expect("the test batch builds")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

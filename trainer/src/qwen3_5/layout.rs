@@ -156,33 +156,18 @@ mod tests {
     use tch::{Kind, nn};
 
     use super::*;
-    use crate::preprocess::{self, ImageProcessorConfig, PromptSample, QwenTokenizer, RgbImage};
+    use crate::preprocess;
     use crate::qwen3_5::Qwen3_5Model;
 
     /// Two samples of different lengths (so one is padded), two views each.
     fn batch() -> MultimodalBatch {
-        let images = [RgbImage::pattern(64, 1), RgbImage::pattern(64, 2)];
-        let prompts = [
-            PromptSample {
-                images: &images,
-                instruction: "stack the cups",
-            },
-            PromptSample {
-                images: &images,
-                instruction: "open the drawer and put the bowl inside it",
-            },
-        ];
-        let image_config = ImageProcessorConfig {
-            min_pixels: 64 * 64,
-            ..Default::default()
-        };
-        preprocess::build_batch(
-            &prompts,
-            &QwenTokenizer::byte_level(),
-            &image_config,
-            preprocess::PaddingSide::Left,
+        preprocess::two_sample_batch(
+            [
+                "stack the cups",
+                "open the drawer and put the bowl inside it",
+            ],
+            1,
         )
-        .unwrap()
     }
 
     #[test]

@@ -238,31 +238,8 @@ mod tests {
         let config = Qwen3_5Config::tiny();
         let vs = nn::VarStore::new(Device::Cpu);
         let model = Qwen3_5Model::new(&vs.root(), &config);
-        let images = [RgbImage::pattern(64, 3), RgbImage::pattern(64, 4)];
-        let samples = [
-            PromptSample {
-                images: &images,
-                instruction: "stack the cups",
-            },
-            PromptSample {
-                images: &images,
-                instruction: "open the drawer",
-            },
-        ];
-        let image_config = ImageProcessorConfig {
-            min_pixels: 64 * 64,
-            ..Default::default()
-        };
         let build = |multiple| {
-            preprocess::build_batch_padded(
-                &samples,
-                &QwenTokenizer::byte_level(),
-                &image_config,
-                preprocess::PaddingSide::Left,
-                preprocess::PixelStage::Host,
-                multiple,
-            )
-            .unwrap()
+            preprocess::two_sample_batch(["stack the cups", "open the drawer"], multiple)
         };
         let (longest, bucketed) = (build(1), build(64));
         let (n, padded) = (longest.input_ids.size()[1], bucketed.input_ids.size()[1]);
