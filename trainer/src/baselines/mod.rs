@@ -216,13 +216,7 @@ impl BaselineInputs {
 impl BaselineBatch {
     /// Every tensor on `device`, copied asynchronously from pinned memory.
     pub fn to_device(self, device: Device) -> Self {
-        let f = |t: Tensor| {
-            if t.device() == device {
-                t
-            } else {
-                t.to_device_(device, t.kind(), true, false)
-            }
-        };
+        let f = |t: Tensor| crate::qwen3_5::upload::upload(&t, device);
         Self {
             inputs: self.inputs.map(f),
             actions: f(self.actions),

@@ -109,23 +109,17 @@ impl SequenceLayout {
 
     /// The layout on `device`, uploaded without waiting (a shallow copy where it already is).
     pub fn to_device(&self, device: Device) -> Self {
-        Self {
-            position_ids: upload(&self.position_ids, device),
-            next_position: upload(&self.next_position, device),
-            image_slots: upload(&self.image_slots, device),
-            padded: self.padded,
-            patches: self.patches.to_device(device),
-        }
+        self.map(|t| upload(t, device))
     }
 
     /// Each tensor through `f` (pinning, moving).
-    pub fn map(self, f: impl Fn(Tensor) -> Tensor) -> Self {
+    pub fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> Self {
         Self {
-            position_ids: f(self.position_ids),
-            next_position: f(self.next_position),
-            image_slots: f(self.image_slots),
+            position_ids: f(&self.position_ids),
+            next_position: f(&self.next_position),
+            image_slots: f(&self.image_slots),
             padded: self.padded,
-            patches: self.patches.map(f),
+            patches: self.patches.map(&f),
         }
     }
 }

@@ -78,23 +78,17 @@ impl PatchLayout {
 
     /// The layout on `device`, uploaded without waiting.
     pub fn to_device(&self, device: Device) -> Self {
-        Self {
-            rows: upload(&self.rows, device),
-            cols: upload(&self.cols, device),
-            taps: upload(&self.taps, device),
-            tap_weights: upload(&self.tap_weights, device),
-            segments: self.segments.clone(),
-        }
+        self.map(|t| upload(t, device))
     }
 
     /// Each tensor through `f` (pinning, moving).
-    pub fn map(self, f: impl Fn(Tensor) -> Tensor) -> Self {
+    pub fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> Self {
         Self {
-            rows: f(self.rows),
-            cols: f(self.cols),
-            taps: f(self.taps),
-            tap_weights: f(self.tap_weights),
-            segments: self.segments,
+            rows: f(&self.rows),
+            cols: f(&self.cols),
+            taps: f(&self.taps),
+            tap_weights: f(&self.tap_weights),
+            segments: self.segments.clone(),
         }
     }
 }

@@ -11,7 +11,7 @@ use crate::preprocess::{
 };
 use crate::qwen3_5::MultimodalBatch;
 use crate::qwen3_5::layout::{LayoutSpec, SequenceLayout};
-use crate::qwen3_5::upload::pinned;
+use crate::qwen3_5::upload::{pinned, upload};
 
 /// One decoded training sample (what the data loader hands the trainer).
 #[derive(Debug, Clone)]
@@ -251,14 +251,7 @@ impl TrainingBatch {
     /// From pinned host memory the copies are asynchronous on the current stream, which
     /// orders them before the kernels that read them.
     pub fn to_device(self, device: Device) -> Self {
-        let move_to_device = |t: Tensor| {
-            if t.device() == device {
-                t
-            } else {
-                t.to_device_(device, t.kind(), true, false)
-            }
-        };
-        self.map(move_to_device, |t| t)
+        self.map(|t| upload(&t, device), |t| t)
     }
 
     /// Every tensor in page-locked host memory, so copies to `device` (a GPU) can overlap.
@@ -274,7 +267,7 @@ impl TrainingBatch {
             attention_mask: tokens(b.attention_mask),
             pixel_values: b.pixel_values.map(&f),
             image_grid_thw: b.image_grid_thw,
-            layout: b.layout.map(|layout| layout.map(&f)),
+            layout: b.layout.map(|layout| layout.map(|t| f(t.shallow_clone()))),
         };
         Self {
             current: multimodal(self.current),
