@@ -11,6 +11,8 @@ use crate::qwen3_5::{Qwen3_5Config, byte_tokenizer};
 
 /// Most dynamics tokens a policy may have (the ablations use at most 16).
 pub const MAX_DYNAMICS_TOKENS: i64 = 256;
+/// Most flow-matching draws per chunk in training (each multiplies the expert's activations).
+pub const MAX_FLOW_SAMPLES: i64 = 64;
 
 /// The whole policy: backbone, dynamics tokens and the three heads.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -196,6 +198,11 @@ pub struct ActionExpertConfig {
     /// Odd blocks self-attend over the action tokens instead of cross-attending (GR00T).
     pub interleave_self_attention: bool,
     pub tau_sampling: TauSampling,
+    /// K, the (τ, ε) draws per chunk in training: the expert's loss is the mean over K noisy
+    /// copies of each chunk against one VLM context (CogACT's repeated diffusion steps). The
+    /// same objective as K = 1 (the paper's) with K times the expert's gradient signal per VLM
+    /// forward; the VLM's cost is unchanged.
+    pub flow_samples: i64,
     /// Euler steps from τ = 0 (noise) to τ = 1 at inference.
     pub inference_steps: i64,
     /// Scale of the Gaussian the inference integration starts from: 1 samples the learned
@@ -216,6 +223,7 @@ impl Default for ActionExpertConfig {
             heads: 8,
             interleave_self_attention: true,
             tau_sampling: TauSampling::Uniform,
+            flow_samples: 1,
             inference_steps: 10,
             inference_noise_scale: 1.0,
         }
@@ -337,6 +345,15 @@ impl SgWamConfig {
                 return Err(invalid(key, format!("must be at least 1, got {value}")));
             }
         }
+        if !(1..=MAX_FLOW_SAMPLES).contains(&expert.flow_samples) {
+            return Err(invalid(
+                "model.action_expert.flow_samples",
+                format!(
+                    "must be in [1, {MAX_FLOW_SAMPLES}], got {}",
+                    expert.flow_samples
+                ),
+            ));
+        }
         if !(expert.inference_noise_scale.is_finite() && expert.inference_noise_scale >= 0.0) {
             return Err(invalid(
                 "model.action_expert.inference_noise_scale",
@@ -407,6 +424,7 @@ mod tests {
         assert_eq!(config.world_model.ema_momentum, 0.999);
         assert_eq!(config.world_model.delta, 8);
         assert_eq!(config.action_expert.horizon, 8);
+        assert_eq!(config.action_expert.flow_samples, 1);
         assert_eq!(config.geometry.teacher_dim, 2048);
         config.validate().unwrap();
         SgWamConfig::tiny().validate().unwrap();
@@ -435,6 +453,16 @@ mod tests {
                 .to_string()
                 .contains("ema_momentum")
         );
+        for flow_samples in [0, MAX_FLOW_SAMPLES + 1] {
+            config = SgWamConfig::tiny();
+            config.action_expert.flow_samples = flow_samples;
+            let err = config.validate().unwrap_err().to_string();
+            assert!(
+                err.contains("model.action_expert.flow_samples")
+                    && err.contains(&flow_samples.to_string()),
+                "{err}"
+            );
+        }
     }
 
     #[test]

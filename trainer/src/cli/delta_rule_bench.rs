@@ -1,6 +1,6 @@
 //! `sgwam-trainer delta-rule-bench`: the gated delta rule's forward and backward as one chunk
-//! (what a GPU runs up to 256 tokens) against 64-token chunks, per sequence length, with the
-//! largest difference between the two results.
+//! (what a GPU runs up to 256 tokens) against 64-token chunks, each with either form of the
+//! UT transform, per sequence length, with the largest difference from the reference.
 
 use clap::Args;
 use sgwam_trainer::qwen3_5::delta_rule_bench::{DeltaRuleShape, compare_chunk_sizes};
@@ -40,7 +40,7 @@ pub fn run(args: DeltaRuleBenchArgs) -> anyhow::Result<()> {
         device, kind, args.batch, args.heads, args.key_dim, args.value_dim
     );
     println!(
-        "| tokens | 64-token chunks (solve alone) | one chunk of | one chunk (solve alone) | speed-up | max |diff| |"
+        "| tokens | chunk | UT transform | forward + backward | transform alone | max |diff| from 64 by substitution |"
     );
     println!("|---|---|---|---|---|---|");
     for &seq in &args.seq {
@@ -52,18 +52,11 @@ pub fn run(args: DeltaRuleBenchArgs) -> anyhow::Result<()> {
             key_dim: args.key_dim,
             value_dim: args.value_dim,
         };
-        let row = compare_chunk_sizes(shape, kind, device, args.warmup, args.iterations);
-        let reference = format!("{:.3} ms ({:.3})", row.reference.ms, row.reference.solve_ms);
-        match &row.chosen {
-            Some(chosen) => println!(
-                "| {seq} | {reference} | {} | {:.3} ms ({:.3}) | {:.2}x | {:.2e} |",
-                chosen.chunk_size,
-                chosen.ms,
-                chosen.solve_ms,
-                row.reference.ms / chosen.ms,
-                row.max_abs_diff
-            ),
-            None => println!("| {seq} | {reference} | - | - | - | - |"),
+        for row in compare_chunk_sizes(shape, kind, device, args.warmup, args.iterations) {
+            println!(
+                "| {seq} | {} | {:?} | {:.3} ms | {:.3} ms | {:.2e} |",
+                row.chunk_size, row.solve, row.ms, row.transform_ms, row.max_abs_diff
+            );
         }
     }
     Ok(())

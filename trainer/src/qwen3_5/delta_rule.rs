@@ -42,6 +42,83 @@ pub fn chunk_size_for(seq_len: i64, device: tch::Device) -> i64 {
     }
 }
 
+/// How the chunked form applies `(I + strictly_lower(A))⁻¹`, the UT transform of a chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TriangularSolve {
+    /// `linalg_solve_triangular` against each right-hand side (one solve per use).
+    Substitution,
+    /// The inverse itself by blocks ([`unit_lower_inverse`]), then matrix products: the
+    /// flash-linear-attention form, all batched matrix products after 16 small row updates.
+    BlockedInverse,
+}
+
+/// Side of the diagonal blocks [`unit_lower_inverse`] inverts row by row.
+const INVERSE_BLOCK: i64 = 16;
+
+/// `(I + strictly_lower(A))⁻¹` for `A` `[..., C, C]` (its diagonal and upper part are
+/// ignored, as the unit-triangular solve ignores them).
+///
+/// The diagonal blocks of 16 are inverted by substitution, `X_i = e_i − Σ_{j<i} L_ij X_j`,
+/// all blocks at once; then pairs of neighbouring inverses merge level by level,
+/// `[[X, 0], [Y, Z]]⁻¹ = [[X⁻¹, 0], [−Z⁻¹ Y X⁻¹, Z⁻¹]]`, until one block covers the
+/// matrix (padded with the identity to a power-of-two number of blocks).
+pub fn unit_lower_inverse(system: &Tensor) -> Tensor {
+    let shape = system.size();
+    let size = shape[shape.len() - 1];
+    let lead = &shape[..shape.len() - 2];
+    let block = INVERSE_BLOCK.min(size);
+    let mut padded = block;
+    while padded < size {
+        padded *= 2;
+    }
+    let lower = system.tril(-1);
+    let lower = if padded > size {
+        lower.constant_pad_nd([0, padded - size, 0, padded - size])
+    } else {
+        lower
+    };
+    // `[..., C, C]` as a grid of `[s, s]` blocks: `[..., m, s, m, s]`, block (r, c) at [r, :, c, :].
+    let grid = |s: i64| {
+        let m = padded / s;
+        let mut dims = lead.to_vec();
+        dims.extend([m, s, m, s]);
+        lower.reshape(dims)
+    };
+    // The blocks on the `offset`-th block diagonal, `[..., m - |offset|, s, s]`.
+    let block_diagonal = |s: i64, offset: i64| grid(s).diagonal(offset, -4, -2).movedim_int(-1, -3);
+
+    let strict = block_diagonal(block, 0);
+    let eye = Tensor::eye(block, (strict.kind(), strict.device()));
+    let mut rows: Vec<Tensor> = vec![eye.get(0).expand_as(&strict.select(-2, 0))];
+    for i in 1..block {
+        let earlier = Tensor::stack(&rows, -2);
+        let coefficients = strict.select(-2, i).narrow(-1, 0, i).unsqueeze(-2);
+        rows.push(eye.get(i) - coefficients.matmul(&earlier).squeeze_dim(-2));
+    }
+    let mut inverse = Tensor::stack(&rows, -2);
+    let mut s = block;
+    while s < padded {
+        let count = padded / s;
+        let first = inverse.slice(-3, 0, count, 2);
+        let second = inverse.slice(-3, 1, count, 2);
+        let coupling = block_diagonal(s, -1).slice(-3, 0, count - 1, 2);
+        let corner = -second.matmul(&coupling).matmul(&first);
+        let top = Tensor::cat(&[&first, &first.zeros_like()], -1);
+        let bottom = Tensor::cat(&[&corner, &second], -1);
+        inverse = Tensor::cat(&[top, bottom], -2);
+        s *= 2;
+    }
+    inverse
+        .squeeze_dim(-3)
+        .narrow(-2, 0, size)
+        .narrow(-1, 0, size)
+}
+
+/// The form of the UT transform the layer runs on `device`.
+pub fn solve_for(_device: tch::Device) -> TriangularSolve {
+    TriangularSolve::Substitution
+}
+
 /// Inputs in the layout the layer produces them: `q`, `k` `[B, T, H, d_k]`, `v` `[B, T, H, d_v]`,
 /// `g` (log-decay, ≤ 0) and `beta` `[B, T, H]`.
 pub struct DeltaRuleInputs<'a> {
@@ -70,7 +147,11 @@ fn l2_normalize(xs: &Tensor) -> Tensor {
 }
 
 /// The chunked form. Returns `[B, T, H, d_v]` in the kind of `query`.
-pub fn chunked_gated_delta_rule(inputs: &DeltaRuleInputs, chunk_size: i64) -> Tensor {
+pub fn chunked_gated_delta_rule(
+    inputs: &DeltaRuleInputs,
+    chunk_size: i64,
+    solve: TriangularSolve,
+) -> Tensor {
     let output_kind = inputs.query.kind();
     let (query, key, value, g, beta) = prepare(inputs);
     let [batch, heads, seq_len, k_dim] = query.size()[..] else {
@@ -106,8 +187,14 @@ pub fn chunked_gated_delta_rule(inputs: &DeltaRuleInputs, chunk_size: i64) -> Te
     let key_t = key.transpose(-1, -2);
     let ut_system = k_beta.matmul(&key_t) * &pairwise_decay;
     let intra_chunk = query.matmul(&key_t) * &pairwise_decay;
-    // (I + strictly_lower(A))⁻¹ applied to the right-hand sides; the solve ignores A's diagonal.
-    let new_values = ut_system.linalg_solve_triangular(&v_beta, false, true, true);
+    // (I + strictly_lower(A))⁻¹ applied to the right-hand sides; both forms ignore A's diagonal.
+    let inverse =
+        (solve == TriangularSolve::BlockedInverse).then(|| unit_lower_inverse(&ut_system));
+    let apply_ut = |rhs: &Tensor| match &inverse {
+        Some(inverse) => inverse.matmul(rhs),
+        None => ut_system.linalg_solve_triangular(rhs, false, true, true),
+    };
+    let new_values = apply_ut(&v_beta);
     // `[B, H, T_padded, d_v]` -> `[B, T, H, d_v]` in the inputs' kind.
     let finish = |outputs: Tensor| {
         outputs
@@ -121,7 +208,7 @@ pub fn chunked_gated_delta_rule(inputs: &DeltaRuleInputs, chunk_size: i64) -> Te
         return finish(intra_chunk.matmul(&new_values).squeeze_dim(2));
     }
     let decayed_k_beta = &k_beta * cum_decay.exp().unsqueeze(-1);
-    let k_cum_decay = ut_system.linalg_solve_triangular(&decayed_k_beta, false, true, true);
+    let k_cum_decay = apply_ut(&decayed_k_beta);
 
     let query = &query * cum_decay.exp().unsqueeze(-1);
     let last = cum_decay.narrow(-1, chunk_size - 1, 1);
@@ -212,17 +299,46 @@ mod tests {
                 g: &g,
                 beta: &beta,
             };
-            let chunked = chunked_gated_delta_rule(&inputs, chunk);
             let recurrent = recurrent_gated_delta_rule(&inputs);
-            assert_eq!(chunked.size(), vec![2, seq_len, 3, 6]);
-            let diff = max_abs_diff(&chunked, &recurrent);
-            assert!(
-                diff < 1e-5,
-                "T={seq_len} chunk={chunk}: max |diff| = {diff}"
-            );
-            worst = worst.max(diff);
+            for solve in [
+                TriangularSolve::Substitution,
+                TriangularSolve::BlockedInverse,
+            ] {
+                let chunked = chunked_gated_delta_rule(&inputs, chunk, solve);
+                assert_eq!(chunked.size(), vec![2, seq_len, 3, 6]);
+                let diff = max_abs_diff(&chunked, &recurrent);
+                assert!(
+                    diff < 1e-5,
+                    "T={seq_len} chunk={chunk} {solve:?}: max |diff| = {diff}"
+                );
+                worst = worst.max(diff);
+            }
         }
-        eprintln!("chunked vs recurrent gated delta rule: max |diff| {worst:.3e} over 10 lengths");
+        eprintln!(
+            "chunked vs recurrent gated delta rule: max |diff| {worst:.3e} over 10 lengths, both solves"
+        );
+    }
+
+    #[test]
+    fn the_blocked_inverse_inverts_unit_lower_triangular_systems() {
+        tch::manual_seed(5);
+        for size in [1, 4, 16, 24, 64, 150, 192] {
+            // Entries like the UT system's: |k_i·k_j| ≤ 1 scaled by β and decays ≤ 1.
+            let system = Tensor::rand([2, 3, size, size], (Kind::Float, Device::Cpu)) * 0.6 - 0.3;
+            let inverse = unit_lower_inverse(&system);
+            assert_eq!(inverse.size(), vec![2, 3, size, size]);
+            let eye = Tensor::eye(size, (Kind::Float, Device::Cpu));
+            let solved = system.linalg_solve_triangular(&eye.expand_as(&system), false, true, true);
+            let diff = max_abs_diff(&inverse, &solved);
+            let scale = solved.abs().max().double_value(&[]);
+            assert!(
+                diff <= 1e-5 * scale.max(1.0),
+                "C={size}: max |diff| {diff} (scale {scale})"
+            );
+            // Lower unit-triangular, whatever the input's diagonal and upper part held.
+            assert!(max_abs_diff(&inverse.triu(1), &inverse.triu(1).zeros_like()) == 0.0);
+            assert!(max_abs_diff(&inverse.diagonal(0, -2, -1), &eye.diagonal(0, -2, -1)) == 0.0);
+        }
     }
 
     #[test]
@@ -235,14 +351,14 @@ mod tests {
             g: &g,
             beta: &beta,
         };
-        let full = chunked_gated_delta_rule(&inputs, 8);
+        let full = chunked_gated_delta_rule(&inputs, 8, TriangularSolve::Substitution);
         let value2 = value.copy();
         let _ = value2.narrow(1, 15, 5).fill_(3.0);
         let inputs2 = DeltaRuleInputs {
             value: &value2,
             ..inputs
         };
-        let changed = chunked_gated_delta_rule(&inputs2, 8);
+        let changed = chunked_gated_delta_rule(&inputs2, 8, TriangularSolve::Substitution);
         assert!(max_abs_diff(&full.narrow(1, 0, 15), &changed.narrow(1, 0, 15)) < 1e-6);
         assert!(max_abs_diff(&full.narrow(1, 15, 5), &changed.narrow(1, 15, 5)) > 1e-3);
     }
@@ -258,7 +374,7 @@ mod tests {
             g: &g,
             beta: &beta,
         };
-        chunked_gated_delta_rule(&inputs, 4)
+        chunked_gated_delta_rule(&inputs, 4, TriangularSolve::Substitution)
             .sum(Kind::Float)
             .backward();
         assert!(query.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0);
@@ -277,10 +393,10 @@ mod tests {
         assert_eq!(single_chunk_size(300), None);
     }
 
-    /// One chunk and chunks of 64 are the same function, gradients included.
+    /// One chunk and chunks of 64, by either solve, are the same function, gradients included.
     #[test]
     fn one_chunk_matches_chunks_of_64_with_gradients() {
-        let run = |chunk: i64| {
+        let run = |chunk: i64, solve: TriangularSolve| {
             let [query, key, value, g, beta] = random_inputs(150, 3);
             let leaves = [query, key, value, g, beta].map(|t| t.set_requires_grad(true));
             let inputs = DeltaRuleInputs {
@@ -290,26 +406,38 @@ mod tests {
                 g: &leaves[3],
                 beta: &leaves[4],
             };
-            let out = chunked_gated_delta_rule(&inputs, chunk);
+            let out = chunked_gated_delta_rule(&inputs, chunk, solve);
             (out.shallow_clone() * out.detach().sin())
                 .sum(Kind::Float)
                 .backward();
             let grads: Vec<Tensor> = leaves.iter().map(Tensor::grad).collect();
             (out.detach(), grads)
         };
-        let (one, one_grads) = run(single_chunk_size(150).unwrap());
-        let (many, many_grads) = run(CHUNK_SIZE);
-        assert!(max_abs_diff(&one, &many) < 1e-5);
-        for (name, (a, b)) in ["q", "k", "v", "g", "beta"]
-            .iter()
-            .zip(one_grads.iter().zip(&many_grads))
-        {
-            let diff = max_abs_diff(a, b);
-            let scale = b.abs().max().double_value(&[]);
-            assert!(
-                diff <= 1e-4 * scale.max(1.0),
-                "d{name}: max |diff| {diff} (scale {scale})"
-            );
+        let (many, many_grads) = run(CHUNK_SIZE, TriangularSolve::Substitution);
+        for (chunk, solve) in [
+            (
+                single_chunk_size(150).unwrap(),
+                TriangularSolve::Substitution,
+            ),
+            (
+                single_chunk_size(150).unwrap(),
+                TriangularSolve::BlockedInverse,
+            ),
+            (CHUNK_SIZE, TriangularSolve::BlockedInverse),
+        ] {
+            let (one, one_grads) = run(chunk, solve);
+            assert!(max_abs_diff(&one, &many) < 1e-5, "{chunk} {solve:?}");
+            for (name, (a, b)) in ["q", "k", "v", "g", "beta"]
+                .iter()
+                .zip(one_grads.iter().zip(&many_grads))
+            {
+                let diff = max_abs_diff(a, b);
+                let scale = b.abs().max().double_value(&[]);
+                assert!(
+                    diff <= 1e-4 * scale.max(1.0),
+                    "{chunk} {solve:?} d{name}: max |diff| {diff} (scale {scale})"
+                );
+            }
         }
     }
 }

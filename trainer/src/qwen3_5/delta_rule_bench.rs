@@ -1,15 +1,19 @@
 //! Timing the chunked gated delta rule as one chunk ([`single_chunk_size`], what a GPU runs
-//! up to 256 tokens) against the 64-token chunks of transformers and
-//! flash-linear-attention, forward and backward, on random inputs of the layer's layout; and
-//! how far apart the two results are (they compute the same function). Beside each, the time
-//! of its triangular solve alone: the one step of the chunked form that is neither a matrix
-//! product nor elementwise, and what a fused kernel replaces by a blocked substitution.
+//! up to 256 tokens) against the 64-token chunks of transformers and flash-linear-attention,
+//! each with either form of the UT transform ([`TriangularSolve`]), forward and backward, on
+//! random inputs of the layer's layout; how far each result is from the 64-token chunks with
+//! substitution (they compute the same function); and beside each, the time of its UT
+//! transform alone: the one step of the chunked form that is not all matrix products and
+//! elementwise work.
 
 use std::time::Instant;
 
 use tch::{Device, Kind, Tensor};
 
-use super::delta_rule::{CHUNK_SIZE, DeltaRuleInputs, chunked_gated_delta_rule, single_chunk_size};
+use super::delta_rule::{
+    CHUNK_SIZE, DeltaRuleInputs, TriangularSolve, chunked_gated_delta_rule, single_chunk_size,
+    unit_lower_inverse,
+};
 use crate::train::phases::synchronize;
 
 /// One layer's delta-rule call: `[batch, seq, heads, key_dim]` queries and keys,
@@ -23,58 +27,61 @@ pub struct DeltaRuleShape {
     pub value_dim: i64,
 }
 
-/// Forward + backward time of one chunk length.
+/// Forward + backward time of one (chunk length, solve) pair.
 #[derive(Debug, Clone)]
-pub struct ChunkTiming {
+pub struct RuleTiming {
     pub chunk_size: i64,
+    pub solve: TriangularSolve,
     /// Mean over the timed iterations, milliseconds.
     pub ms: f64,
-    /// The UT system's triangular solve alone at this chunk length (forward and backward,
-    /// in fp32 as the rule runs it), milliseconds.
-    pub solve_ms: f64,
-}
-
-/// The two chunk lengths at one shape, and how far apart their results are.
-#[derive(Debug, Clone)]
-pub struct ChunkComparison {
-    pub shape: DeltaRuleShape,
-    pub reference: ChunkTiming,
-    /// The sequence as one chunk; `None` past [`super::delta_rule::SINGLE_CHUNK_MAX`] tokens
-    /// or when one chunk is the 64-token chunk itself.
-    pub chosen: Option<ChunkTiming>,
-    /// Largest |difference| of the outputs and of the gradients of q, k, v, g and beta.
+    /// The UT transform alone at this chunk length (forward and backward, fp32 as the rule
+    /// runs it, applied to the value right-hand sides), milliseconds.
+    pub transform_ms: f64,
+    /// Largest |difference| of the output and of the gradients of q, k, v, g and beta from
+    /// the 64-token chunks with substitution.
     pub max_abs_diff: f64,
 }
 
-/// Times `warmup + iterations` forward and backward passes at the reference and the chosen
-/// chunk length, synchronising the device around the timed ones.
+/// Times `warmup + iterations` forward and backward passes of 64-token chunks and, where the
+/// model runs it ([`single_chunk_size`]), of the sequence as one chunk, each with both
+/// solves; the first row is the 64-token chunks with substitution, the reference.
 pub fn compare_chunk_sizes(
     shape: DeltaRuleShape,
     kind: Kind,
     device: Device,
     warmup: u32,
     iterations: u32,
-) -> ChunkComparison {
+) -> Vec<RuleTiming> {
     let inputs = random_inputs(shape, kind, device);
-    let (reference, reference_out) = time(&inputs, CHUNK_SIZE, device, warmup, iterations);
-    let one_chunk = single_chunk_size(shape.seq).filter(|&size| size != CHUNK_SIZE);
-    let (chosen, max_abs_diff) = if let Some(size) = one_chunk {
-        let (timing, out) = time(&inputs, size, device, warmup, iterations);
-        let diff = reference_out
-            .iter()
-            .zip(&out)
-            .map(|(a, b)| (a - b).abs().max().double_value(&[]))
-            .fold(0.0, f64::max);
-        (Some(timing), diff)
-    } else {
-        (None, 0.0)
-    };
-    ChunkComparison {
-        shape,
-        reference,
-        chosen,
-        max_abs_diff,
+    let mut chunks = vec![CHUNK_SIZE];
+    chunks.extend(single_chunk_size(shape.seq).filter(|&size| size != CHUNK_SIZE));
+    let mut reference: Option<Vec<Tensor>> = None;
+    let mut rows = Vec::new();
+    for chunk_size in chunks {
+        for solve in [
+            TriangularSolve::Substitution,
+            TriangularSolve::BlockedInverse,
+        ] {
+            let (ms, out) = time(&inputs, chunk_size, solve, device, warmup, iterations);
+            let max_abs_diff = match &reference {
+                Some(reference) => reference
+                    .iter()
+                    .zip(&out)
+                    .map(|(a, b)| (a - b).abs().max().double_value(&[]))
+                    .fold(0.0, f64::max),
+                None => 0.0,
+            };
+            reference.get_or_insert(out);
+            rows.push(RuleTiming {
+                chunk_size,
+                solve,
+                ms,
+                transform_ms: time_transform(shape, chunk_size, solve, device, warmup, iterations),
+                max_abs_diff,
+            });
+        }
     }
+    rows
 }
 
 /// Leaf tensors in the layer's layout: q, k, v, g (log-decay ≤ 0), beta in (0, 1).
@@ -97,91 +104,8 @@ fn random_inputs(shape: DeltaRuleShape, kind: Kind, device: Device) -> [Tensor; 
     ]
 }
 
-/// The timing at `chunk_size`, and the last pass's output and input gradients (fp32).
-fn time(
-    inputs: &[Tensor; 5],
-    chunk_size: i64,
-    device: Device,
-    warmup: u32,
-    iterations: u32,
-) -> (ChunkTiming, Vec<Tensor>) {
-    let pass = || {
-        for x in inputs {
-            let mut grad = x.grad();
-            if grad.defined() {
-                let _ = grad.zero_();
-            }
-        }
-        let [query, key, value, g, beta] = inputs;
-        let out = chunked_gated_delta_rule(
-            &DeltaRuleInputs {
-                query,
-                key,
-                value,
-                g,
-                beta,
-            },
-            chunk_size,
-        );
-        out.to_kind(Kind::Float)
-            .square()
-            .sum(Kind::Float)
-            .backward();
-        out
-    };
-    for _ in 0..warmup {
-        let _ = pass();
-    }
-    synchronize(device);
-    let started = Instant::now();
-    let mut out = None;
-    for _ in 0..iterations.max(1) {
-        out = Some(pass());
-    }
-    synchronize(device);
-    let ms = started.elapsed().as_secs_f64() * 1e3 / iterations.max(1) as f64;
-    let mut results = vec![out.expect("at least one pass").to_kind(Kind::Float)];
-    results.extend(inputs.iter().map(|x| x.grad().to_kind(Kind::Float)));
-    let [query, _, value, ..] = inputs;
-    let shape = (query.size(), value.size()[3]);
-    let solve_ms = time_solve(shape, chunk_size, device, warmup, iterations);
-    (
-        ChunkTiming {
-            chunk_size,
-            ms,
-            solve_ms,
-        },
-        results,
-    )
-}
-
-/// Forward + backward of the unit lower-triangular solve the chunked form runs once per
-/// pass (twice past one chunk), at its shape: `[B, H, N, C, C]` against `[B, H, N, C, d_v]`
-/// right-hand sides for `N` chunks of `C` tokens. `query` is `[B, T, H, d_k]`.
-fn time_solve(
-    (query, value_dim): (Vec<i64>, i64),
-    chunk_size: i64,
-    device: Device,
-    warmup: u32,
-    iterations: u32,
-) -> f64 {
-    let [batch, seq, heads, _] = query[..] else {
-        unreachable!("query is 4-D")
-    };
-    let chunks = (seq + chunk_size - 1) / chunk_size;
-    let options = (Kind::Float, device);
-    let system = (Tensor::randn([batch, heads, chunks, chunk_size, chunk_size], options) * 0.1)
-        .tril(-1)
-        .set_requires_grad(true);
-    let rhs = Tensor::randn([batch, heads, chunks, chunk_size, value_dim], options)
-        .set_requires_grad(true);
-    let pass = || {
-        system
-            .linalg_solve_triangular(&rhs, false, true, true)
-            .square()
-            .sum(Kind::Float)
-            .backward();
-    };
+/// Mean milliseconds of `pass` over `iterations` after `warmup`, synchronising around them.
+fn mean_ms(device: Device, warmup: u32, iterations: u32, mut pass: impl FnMut()) -> f64 {
     for _ in 0..warmup {
         pass();
     }
@@ -194,12 +118,84 @@ fn time_solve(
     started.elapsed().as_secs_f64() * 1e3 / iterations.max(1) as f64
 }
 
+/// The time of the rule at `chunk_size` with `solve`, and the last pass's output and input
+/// gradients (fp32).
+fn time(
+    inputs: &[Tensor; 5],
+    chunk_size: i64,
+    solve: TriangularSolve,
+    device: Device,
+    warmup: u32,
+    iterations: u32,
+) -> (f64, Vec<Tensor>) {
+    let mut out = None;
+    let ms = mean_ms(device, warmup, iterations, || {
+        for x in inputs {
+            let mut grad = x.grad();
+            if grad.defined() {
+                let _ = grad.zero_();
+            }
+        }
+        let [query, key, value, g, beta] = inputs;
+        let result = chunked_gated_delta_rule(
+            &DeltaRuleInputs {
+                query,
+                key,
+                value,
+                g,
+                beta,
+            },
+            chunk_size,
+            solve,
+        );
+        result
+            .to_kind(Kind::Float)
+            .square()
+            .sum(Kind::Float)
+            .backward();
+        out = Some(result);
+    });
+    let mut results = vec![out.expect("at least one pass").to_kind(Kind::Float)];
+    results.extend(inputs.iter().map(|x| x.grad().to_kind(Kind::Float)));
+    (ms, results)
+}
+
+/// Forward + backward of the UT transform the chunked form runs once per pass (on two
+/// right-hand sides past one chunk), at its shape: `[B, H, N, C, C]` against
+/// `[B, H, N, C, d_v]` right-hand sides for `N` chunks of `C` tokens.
+fn time_transform(
+    shape: DeltaRuleShape,
+    chunk_size: i64,
+    solve: TriangularSolve,
+    device: Device,
+    warmup: u32,
+    iterations: u32,
+) -> f64 {
+    let chunks = (shape.seq + chunk_size - 1) / chunk_size;
+    let options = (Kind::Float, device);
+    let (b, h) = (shape.batch, shape.heads);
+    let system = (Tensor::randn([b, h, chunks, chunk_size, chunk_size], options) * 0.1)
+        .tril(-1)
+        .set_requires_grad(true);
+    let rhs =
+        Tensor::randn([b, h, chunks, chunk_size, shape.value_dim], options).set_requires_grad(true);
+    mean_ms(device, warmup, iterations, || {
+        let solved = match solve {
+            TriangularSolve::Substitution => {
+                system.linalg_solve_triangular(&rhs, false, true, true)
+            }
+            TriangularSolve::BlockedInverse => unit_lower_inverse(&system).matmul(&rhs),
+        };
+        solved.square().sum(Kind::Float).backward();
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn one_chunk_and_64_token_chunks_agree_and_are_both_timed() {
+    fn one_chunk_and_64_token_chunks_agree_with_either_solve_and_are_all_timed() {
         let shape = DeltaRuleShape {
             batch: 2,
             seq: 150,
@@ -207,27 +203,30 @@ mod tests {
             key_dim: 8,
             value_dim: 8,
         };
-        let comparison = compare_chunk_sizes(shape, Kind::Float, Device::Cpu, 1, 2);
-        assert_eq!(comparison.reference.chunk_size, 64);
-        let chosen = comparison.chosen.expect("150 tokens are one chunk of 192");
-        assert_eq!(chosen.chunk_size, 192);
-        assert!(comparison.reference.ms > 0.0 && chosen.ms > 0.0);
-        for timing in [&comparison.reference, &chosen] {
-            assert!(
-                timing.solve_ms > 0.0 && timing.solve_ms.is_finite(),
-                "{timing:?}"
-            );
-        }
-        assert!(
-            comparison.max_abs_diff < 1e-3,
-            "{}",
-            comparison.max_abs_diff
+        let rows = compare_chunk_sizes(shape, Kind::Float, Device::Cpu, 1, 2);
+        let pairs: Vec<(i64, TriangularSolve)> =
+            rows.iter().map(|r| (r.chunk_size, r.solve)).collect();
+        use TriangularSolve::{BlockedInverse, Substitution};
+        assert_eq!(
+            pairs,
+            [
+                (64, Substitution),
+                (64, BlockedInverse),
+                (192, Substitution),
+                (192, BlockedInverse)
+            ]
         );
+        assert_eq!(rows[0].max_abs_diff, 0.0, "the reference row");
+        for row in &rows {
+            assert!(row.ms > 0.0 && row.transform_ms > 0.0 && row.transform_ms.is_finite());
+            assert!(row.max_abs_diff < 1e-3, "{row:?}");
+        }
+        assert!(rows[1..].iter().any(|row| row.max_abs_diff > 0.0));
 
         let long = DeltaRuleShape { seq: 300, ..shape };
-        let comparison = compare_chunk_sizes(long, Kind::Float, Device::Cpu, 0, 1);
+        let rows = compare_chunk_sizes(long, Kind::Float, Device::Cpu, 0, 1);
         assert!(
-            comparison.chosen.is_none(),
+            rows.iter().all(|row| row.chunk_size == CHUNK_SIZE),
             "past 256 tokens the model keeps 64"
         );
     }

@@ -3,7 +3,7 @@
 use tch::{Kind, Tensor, nn, nn::Module};
 
 use super::config::Qwen3_5Config;
-use super::delta_rule::{DeltaRuleInputs, chunk_size_for, chunked_gated_delta_rule};
+use super::delta_rule::{DeltaRuleInputs, chunk_size_for, chunked_gated_delta_rule, solve_for};
 use super::norm::GatedRmsNorm;
 
 /// One Gated DeltaNet mixer: projections, depthwise causal conv + SiLU, the gated delta rule,
@@ -148,6 +148,7 @@ impl GatedDeltaNet {
                 beta: &beta,
             },
             chunk_size_for(seq_len, query.device()),
+            solve_for(query.device()),
         );
         let normed = self.norm.forward(
             &core.reshape([-1, self.head_v_dim]),

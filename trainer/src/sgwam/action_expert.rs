@@ -114,6 +114,24 @@ impl ActionExpert {
         context: &Tensor,
         context_mask: Option<&Tensor>,
     ) -> Tensor {
+        let context = self.project_context(context);
+        self.velocity_projected(noisy_actions, tau, &context, context_mask)
+    }
+
+    /// The VLM context `[B, T, D]` in the expert's width `[B, T, width]`.
+    fn project_context(&self, context: &Tensor) -> Tensor {
+        self.context_proj
+            .forward(&context.to_kind(self.action_in.ws.kind()))
+    }
+
+    /// [`Self::velocity`] on a context already through [`Self::project_context`].
+    fn velocity_projected(
+        &self,
+        noisy_actions: &Tensor,
+        tau: &Tensor,
+        context: &Tensor,
+        context_mask: Option<&Tensor>,
+    ) -> Tensor {
         // Noise, τ and actions stay fp32; a bf16 expert computes on bf16 copies.
         let kind = self.action_in.ws.kind();
         let time_features = sinusoidal_embedding(&(tau * TIME_SCALE), TIME_FEATURES).to_kind(kind);
@@ -129,13 +147,12 @@ impl ActionExpert {
                 .forward(&Tensor::cat(&[&actions, &time_tokens], -1))
                 .silu(),
         ) + self.position.narrow(0, 0, horizon).unsqueeze(0);
-        let context = self.context_proj.forward(&context.to_kind(kind));
         for block in &self.blocks {
             let normed = block.norm1.forward(&tokens, &time);
             let attended = if block.self_attention {
                 block.attention.forward(&normed, &normed, None)
             } else {
-                block.attention.forward(&normed, &context, context_mask)
+                block.attention.forward(&normed, context, context_mask)
             };
             tokens = tokens + attended;
             tokens = &tokens + block.feed_forward.forward(&block.norm2.forward(&tokens));
@@ -174,17 +191,23 @@ impl ActionExpert {
         }
     }
 
-    /// τ and ε for each sample, drawn from that sample's own seed. A sample's draw does not
-    /// depend on the batch or rank it lands in, so a data-parallel run computes what a
-    /// single process with the whole batch computes.
+    /// τ `[B·K]` and ε `[B·K, H, action_dim]`, K = `flow_samples` draws for each sample
+    /// (sample-major), all drawn from that sample's own seed. A sample's draws do not depend
+    /// on the batch or rank it lands in, so a data-parallel run computes what a single process
+    /// with the whole batch computes; K = 1 draws what every earlier K = 1 run drew.
     pub fn sample_flow_noise(&self, seeds: &[i64], device: tch::Device) -> (Tensor, Tensor) {
         let shape = [1, self.config.horizon, self.config.action_dim];
+        let draws = self.config.flow_samples;
         let (taus, noises): (Vec<Tensor>, Vec<Tensor>) = seeds
             .iter()
-            .map(|&seed| {
+            .flat_map(|&seed| {
                 tch::manual_seed(seed);
-                let tau = self.sample_tau(1, tch::Device::Cpu);
-                (tau, Tensor::randn(shape, (Kind::Float, tch::Device::Cpu)))
+                (0..draws)
+                    .map(|_| {
+                        let tau = self.sample_tau(1, tch::Device::Cpu);
+                        (tau, Tensor::randn(shape, (Kind::Float, tch::Device::Cpu)))
+                    })
+                    .collect::<Vec<_>>()
             })
             .unzip();
         (
@@ -195,7 +218,8 @@ impl ActionExpert {
 
     /// The conditional flow-matching loss: mean squared error between the predicted velocity
     /// and A − ε over valid chunk steps (`action_mask` `[B, H]`, 0 past the episode end), with
-    /// τ and ε from [`Self::sample_flow_noise`].
+    /// τ and ε from [`Self::sample_flow_noise`]: for each sample the mean over its K draws,
+    /// which all read the one projected context.
     pub fn loss(
         &self,
         actions: &Tensor,
@@ -204,21 +228,32 @@ impl ActionExpert {
         context: &Tensor,
         context_mask: Option<&Tensor>,
     ) -> Tensor {
-        let batch = actions.size()[0];
+        let draws = self.config.flow_samples;
+        let repeat = |t: &Tensor| {
+            if draws == 1 {
+                t.shallow_clone()
+            } else {
+                t.repeat_interleave_self_int(draws, Some(0), None)
+            }
+        };
         let (tau, noise) = self.sample_flow_noise(noise_seeds, actions.device());
+        let actions = repeat(actions);
         let noise = noise.to_kind(actions.kind());
-        let tau_b = tau.view([batch, 1, 1]);
-        let noisy = &tau_b * actions + (-&tau_b + 1.0) * &noise;
-        let velocity = self.velocity(&noisy, &tau, context, context_mask);
-        // Per-sample mean over valid steps, then the batch mean: unlike one mean over all valid
-        // entries, this does not depend on how samples are split between ranks.
-        let squared = (velocity.to_kind(Kind::Float) - (actions - noise))
+        let tau_b = tau.view([-1, 1, 1]);
+        let noisy = &tau_b * &actions + (-&tau_b + 1.0) * &noise;
+        let context = repeat(&self.project_context(context));
+        let context_mask = context_mask.map(repeat);
+        let velocity = self.velocity_projected(&noisy, &tau, &context, context_mask.as_ref());
+        // Per-draw mean over valid steps, then the mean over all draws (K per sample): unlike
+        // one mean over all valid entries, this does not depend on how samples are split
+        // between ranks.
+        let squared = (velocity.to_kind(Kind::Float) - (&actions - noise))
             .square()
             .mean_dim(-1, false, Kind::Float);
-        let mask = action_mask.to_kind(Kind::Float);
-        let per_sample = (squared * &mask).sum_dim_intlist(-1, false, Kind::Float)
+        let mask = repeat(action_mask).to_kind(Kind::Float);
+        let per_draw = (squared * &mask).sum_dim_intlist(-1, false, Kind::Float)
             / mask.sum_dim_intlist(-1, false, Kind::Float).clamp_min(1.0);
-        per_sample.mean(Kind::Float)
+        per_draw.mean(Kind::Float)
     }
 
     /// Integrates from noise at τ = 0 (scaled by `inference_noise_scale`) to actions at τ = 1
@@ -236,5 +271,80 @@ impl ActionExpert {
             actions = &actions + self.velocity(&actions, &tau, context, context_mask) * dt;
         }
         actions
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn build(flow_samples: i64) -> (nn::VarStore, ActionExpert) {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let config = ActionExpertConfig {
+            width: 16,
+            depth: 2,
+            heads: 2,
+            flow_samples,
+            ..Default::default()
+        };
+        let expert = ActionExpert::new(vs.root(), &config, 12);
+        (vs, expert)
+    }
+
+    #[test]
+    fn repeated_draws_average_the_single_draw_loss_over_each_samples_draws() {
+        let (_vs, expert) = build(3);
+        let (batch, horizon, dim) = (2, 8, 7);
+        tch::manual_seed(1);
+        let actions = Tensor::randn([batch, horizon, dim], (Kind::Float, tch::Device::Cpu));
+        let context = Tensor::randn([batch, 5, 12], (Kind::Float, tch::Device::Cpu));
+        let context_mask = Tensor::from_slice2(&[[1i64, 1, 1, 1, 1], [1, 1, 1, 0, 0]]);
+        // The second sample's chunk ends after 5 steps.
+        let action_mask = Tensor::ones([batch, horizon], (Kind::Float, tch::Device::Cpu));
+        let _ = action_mask.get(1).narrow(0, 5, 3).fill_(0.0);
+        let seeds = [11, 12];
+
+        let loss = expert.loss(
+            &actions,
+            &action_mask,
+            &seeds,
+            &context,
+            Some(&context_mask),
+        );
+
+        // The same objective written out: each draw of each sample on its own.
+        let (tau, noise) = expert.sample_flow_noise(&seeds, tch::Device::Cpu);
+        assert_eq!(tau.size(), [6]);
+        let mut total = 0.0;
+        for sample in 0..batch {
+            let valid = action_mask.get(sample).sum(Kind::Float).double_value(&[]);
+            for draw in 0..3 {
+                let row = sample * 3 + draw;
+                let (t, e) = (tau.narrow(0, row, 1), noise.narrow(0, row, 1));
+                let a = actions.narrow(0, sample, 1);
+                let noisy = &t.view([1, 1, 1]) * &a + (-t.view([1, 1, 1]) + 1.0) * &e;
+                let v = expert.velocity(
+                    &noisy,
+                    &t,
+                    &context.narrow(0, sample, 1),
+                    Some(&context_mask.narrow(0, sample, 1)),
+                );
+                let per_step = (v - (&a - &e)).square().mean_dim(-1, false, Kind::Float);
+                total += (per_step * action_mask.narrow(0, sample, 1))
+                    .sum(Kind::Float)
+                    .double_value(&[])
+                    / valid;
+            }
+        }
+        let expected = total / 6.0;
+        let got = loss.double_value(&[]);
+        assert!((got - expected).abs() < 1e-5, "{got} against {expected}");
+
+        // A sample's first draw is the one K = 1 makes from its seed.
+        let (_vs1, single) = build(1);
+        let (tau1, noise1) = single.sample_flow_noise(&seeds, tch::Device::Cpu);
+        assert!(tau1.equal(&Tensor::stack(&[tau.get(0), tau.get(3)], 0)));
+        assert!(noise1.get(1).equal(&noise.get(3)));
     }
 }

@@ -151,27 +151,29 @@ pub fn step_flops(config: &SgWamConfig, shape: BatchShape) -> anyhow::Result<Ste
     };
     let ae = &config.action_expert;
     let (w, h) = (ae.width, ae.horizon);
+    // The context is projected once; each of the K flow draws runs the rest.
+    let draws = b * ae.flow_samples;
     let mut expert = linear(tokens, d, w)
-        + linear(b, 256, w)
-        + linear(b, w, w)
-        + linear(b * h, ae.action_dim, w)
-        + linear(b * h, 2 * w, w)
-        + linear(b * h, w, w)
-        + linear(b, w, 2 * w)
-        + linear(b * h, w, ae.action_dim);
+        + linear(draws, 256, w)
+        + linear(draws, w, w)
+        + linear(draws * h, ae.action_dim, w)
+        + linear(draws * h, 2 * w, w)
+        + linear(draws * h, w, w)
+        + linear(draws, w, 2 * w)
+        + linear(draws * h, w, ae.action_dim);
     for block in 0..ae.depth {
         let self_attention = ae.interleave_self_attention && block % 2 == 1;
         let (kv_tokens, kv_len) = if self_attention {
-            (b * h, h)
+            (draws * h, h)
         } else {
-            (tokens, tq)
+            (tokens * ae.flow_samples, tq)
         };
-        expert += linear(b, w, 2 * w)
-            + 2.0 * linear(b * h, w, w)
+        expert += linear(draws, w, 2 * w)
+            + 2.0 * linear(draws * h, w, w)
             + 2.0 * linear(kv_tokens, w, w)
-            + (b * 4 * h * kv_len * w) as f64
-            + linear(b * h, w, 4 * w)
-            + linear(b * h, 4 * w, w);
+            + (draws * 4 * h * kv_len * w) as f64
+            + linear(draws * h, w, 4 * w)
+            + linear(draws * h, 4 * w, w);
     }
     let online_forward = vlm + geometry + projector + world + expert;
     let ema_forward = if wm.enabled { vlm + projector } else { 0.0 };
@@ -180,4 +182,35 @@ pub fn step_flops(config: &SgWamConfig, shape: BatchShape) -> anyhow::Result<Ste
         ema_forward,
         gated_delta_net_forward: gated_delta_net,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_flow_draw_adds_the_same_expert_work_and_nothing_else() {
+        let shape = BatchShape {
+            batch: 4,
+            sequence: 120,
+            patches_per_image: 64,
+            images_per_sample: 2,
+        };
+        let with_draws = |draws: i64| {
+            let mut config = SgWamConfig::tiny();
+            config.action_expert.flow_samples = draws;
+            step_flops(&config, shape).unwrap()
+        };
+        let (one, two, four) = (with_draws(1), with_draws(2), with_draws(4));
+        let per_draw = two.online_forward - one.online_forward;
+        assert!(per_draw > 0.0);
+        let extra = four.online_forward - one.online_forward;
+        assert!(
+            (extra - 3.0 * per_draw).abs() <= 1e-9 * extra,
+            "{extra} against {per_draw}"
+        );
+        // The VLM and its EMA copy run once whatever K is.
+        assert_eq!(four.ema_forward, one.ema_forward);
+        assert_eq!(four.gated_delta_net_forward, one.gated_delta_net_forward);
+    }
 }
