@@ -6,8 +6,9 @@
 #            BENCH_B32=0, then the PyTorch reference at 12 and 16
 #            (bench/pytorch_reference/sgwam_step.py, BENCH_TORCH_BATCHES) unless BENCH_TORCH=0,
 #            same card; each configuration's phases carry their host syncs per step, and
-#            its EMA pass is also timed replayed from a CUDA graph; then the delta rule alone
-#            at that step's shape (sgwam-trainer delta-rule-bench)
+#            its EMA pass is also timed replayed from a CUDA graph; before them the delta rule
+#            alone at that step's shape (sgwam-trainer delta-rule-bench) unless
+#            BENCH_DELTA_RULE=0; BENCH_ARGS adds flags to ours
 #   ladder   a rung of the replication ladder (scripts/gpu-ladder.sh, configured by its own
 #            variables: RUNGS, SYNTH_ARGS, ...), within LADDER_LIMIT_S (470) or what is left,
 #            with the binaries of LADDER_BIN (default BIN_DIR); it packs into PACK_TO itself
@@ -76,16 +77,22 @@ if [[ $stages == *,bench,* ]]; then
   out=$work/bench
   mkdir -p "$out"
   env_info 2>&1 | tee "$out/env.txt"
+  # The delta rule alone at the full-size step's shape (batch 16, 188 tokens, 16 heads of
+  # 128): one chunk and 64-token chunks, each with both forms of the UT transform, and the
+  # transform timed on its own.
+  if [ "${BENCH_DELTA_RULE:-1}" = 1 ]; then
+    timeout "$(within 60)" "$bin/sgwam-trainer" delta-rule-bench --device cuda --dtype bf16 \
+      --batch 16 --seq 188 --heads 16 --key-dim 128 --value-dim 128 >"$out/delta_rule.txt" 2>&1
+    echo "rc=$?" >>"$out/delta_rule.txt"
+    pack bench
+  fi
   log "bench: ours"
+  # BENCH_ARGS: more `sgwam-trainer bench` flags (`--set train.pad_tokens_to_multiple=64`).
   timeout "$(within $((limit * 37 / 100)))" "$bin/sgwam-trainer" bench --device cuda --precision bf16 \
     --batch "${BENCH_BATCHES:-12,16}" --warmup 2 --steps 4 \
-    --checkpointing "${BENCH_CHECKPOINTING:-off,decoder}" --json-out "$out/ours.jsonl" >"$out/ours.txt" 2>&1
+    --checkpointing "${BENCH_CHECKPOINTING:-off,decoder}" ${BENCH_ARGS:-} \
+    --json-out "$out/ours.jsonl" >"$out/ours.txt" 2>&1
   echo "rc=$?" >>"$out/ours.txt"
-  # The delta rule alone at the full-size step's shape (batch 16, 188 tokens, 16 heads of
-  # 128), with its triangular solve timed on its own.
-  timeout "$(within 60)" "$bin/sgwam-trainer" delta-rule-bench --device cuda --dtype bf16 \
-    --batch 16 --seq 188 --heads 16 --key-dim 128 --value-dim 128 >"$out/delta_rule.txt" 2>&1
-  echo "rc=$?" >>"$out/delta_rule.txt"
   pack bench
   if [ "${BENCH_B32:-1}" = 1 ] && [ "$(elapsed)" -lt $((limit / 3)) ]; then
     timeout 50 "$bin/sgwam-trainer" bench --device cuda --precision bf16 --batch 32 --warmup 1 --steps 3 \
