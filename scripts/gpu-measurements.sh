@@ -6,9 +6,10 @@
 #            BENCH_B32=0, then the PyTorch reference at 12 and 16
 #            (bench/pytorch_reference/sgwam_step.py, BENCH_TORCH_BATCHES) unless BENCH_TORCH=0,
 #            same card; each configuration's phases carry their host syncs per step, and
-#            its EMA pass is also timed replayed from a CUDA graph; before them the delta rule
-#            alone at that step's shape (sgwam-trainer delta-rule-bench) unless
-#            BENCH_DELTA_RULE=0; BENCH_ARGS adds flags to ours
+#            its EMA pass is also timed replayed from a CUDA graph; BENCH_ARGS adds flags to
+#            ours
+#   delta    the delta rule alone at that step's shape (sgwam-trainer delta-rule-bench): one
+#            chunk and 64-token chunks, each UT transform, and the transform alone
 #   ladder   a rung of the replication ladder (scripts/gpu-ladder.sh, configured by its own
 #            variables: RUNGS, SYNTH_ARGS, ...), within LADDER_LIMIT_S (470) or what is left,
 #            with the binaries of LADDER_BIN (default BIN_DIR); it packs into PACK_TO itself
@@ -24,7 +25,7 @@
 #
 # BIN_DIR holds release binaries built on the dev machine (they find the GPU machine's
 # libtorch through LD_LIBRARY_PATH, set here from its torch package). STAGES: comma-separated,
-# default bench,teacher,rep (ladder runs only when named). LIMIT_S (default 560): the whole run's time; each stage's
+# default delta,bench,teacher,rep (ladder runs only when named). LIMIT_S (default 560): the whole run's time; each stage's
 # timeout is cut from it, so a stage that runs long costs only itself. PACK_TO: when set,
 # every finished stage is packed there as <stage>.tar.gz at once (what a time-limited remote
 # call gets back even when a later stage is killed); files over 15 MB are split.
@@ -37,7 +38,7 @@ cd "$(dirname "$0")/.."
 bin=$(cd "${1:?usage: BIN_DIR OFFICIAL_VGGT_DIR WORK_DIR [STAGES]}" && pwd)
 official=${2:?official vggt checkout}
 work=${3:?work dir}
-stages=,${4:-bench,teacher,rep},
+stages=,${4:-delta,bench,teacher,rep},
 limit=${LIMIT_S:-560}
 t0=$(date +%s)
 elapsed() { echo $(($(date +%s) - t0)); }
@@ -73,19 +74,25 @@ env_info() {
   echo "cores $(nproc)"
 }
 
+if [[ $stages == *,delta,* ]]; then
+  # The delta rule alone at the full-size step's shape (batch 16, 188 tokens, 16 heads of
+  # 128): one chunk and 64-token chunks, each with both forms of the UT transform, and the
+  # transform timed on its own.
+  out=$work/delta
+  mkdir -p "$out"
+  env_info >"$out/env.txt" 2>&1
+  log "delta rule"
+  timeout "$(within 90)" "$bin/sgwam-trainer" delta-rule-bench --device cuda --dtype bf16 \
+    --batch 16 --seq 188 --heads 16 --key-dim 128 --value-dim 128 >"$out/delta_rule.txt" 2>&1
+  echo "rc=$?" >>"$out/delta_rule.txt"
+  cat "$out/delta_rule.txt"
+  pack delta
+fi
+
 if [[ $stages == *,bench,* ]]; then
   out=$work/bench
   mkdir -p "$out"
   env_info 2>&1 | tee "$out/env.txt"
-  # The delta rule alone at the full-size step's shape (batch 16, 188 tokens, 16 heads of
-  # 128): one chunk and 64-token chunks, each with both forms of the UT transform, and the
-  # transform timed on its own.
-  if [ "${BENCH_DELTA_RULE:-1}" = 1 ]; then
-    timeout "$(within 60)" "$bin/sgwam-trainer" delta-rule-bench --device cuda --dtype bf16 \
-      --batch 16 --seq 188 --heads 16 --key-dim 128 --value-dim 128 >"$out/delta_rule.txt" 2>&1
-    echo "rc=$?" >>"$out/delta_rule.txt"
-    pack bench
-  fi
   log "bench: ours"
   # BENCH_ARGS: more `sgwam-trainer bench` flags (`--set train.pad_tokens_to_multiple=64`).
   timeout "$(within $((limit * 37 / 100)))" "$bin/sgwam-trainer" bench --device cuda --precision bf16 \
