@@ -344,11 +344,21 @@ fn write_report(
     out: Option<&std::path::Path>,
 ) -> anyhow::Result<()> {
     let report = output.report;
-    let table = format!(
+    let mut table = format!(
         "Success rate:\n\n{}\nGrasped a goal object (the first sub-task):\n\n{}",
         report.table(),
         report.grasp_table()
     );
+    if let Some(seed) = report.config.shared_layout {
+        // Unperturbed, the episodes of a task share one start state: with a deterministic
+        // policy they are one episode repeated, and their interval overstates what is known.
+        table.push_str(&format!(
+            "\nEvery episode starts from the layout of seed {seed}: unperturbed, the episodes of \
+             a task start from the same state, so a deterministic policy (noise scale 0) \
+             repeats one episode per task and its rows count tasks, not independent \
+             episodes.\n"
+        ));
+    }
     println!("{heading}\n{table}");
     if let Some(dir) = out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

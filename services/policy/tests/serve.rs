@@ -1,6 +1,6 @@
 //! PolicyService end to end: a tiny policy trained for two steps, served on a loopback
 //! port, answering concurrent clients in shared forward passes with what the local policy
-//! predicts, and naming the field of a malformed request.
+//! predicts, and naming the field of a malformed request; and the evaluation CLI's report.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -219,4 +219,34 @@ async fn concurrent_requests_share_forward_passes_and_match_the_local_policy() {
     let _ = stop.send(());
     server.await.unwrap().unwrap();
     let _ = std::fs::remove_dir_all(&root);
+}
+
+/// With one shared layout, the unperturbed episodes of a task start from one state, and the
+/// report says what its rows then count; with layouts drawn per episode it says nothing.
+#[test]
+fn an_evaluation_in_one_shared_layout_says_its_unperturbed_episodes_repeat() {
+    let out = scratch("shared-layout-eval");
+    let report = |extra: &[&str]| {
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_sgwam-policy"))
+            .args(["eval-expert", "--suite", "goal", "--tasks-per-suite", "1"])
+            .args(["--episodes-per-task", "2", "--out"])
+            .arg(&out)
+            .args(extra)
+            .output()
+            .expect("running sgwam-policy");
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        std::fs::read_to_string(out.join("eval.md")).unwrap()
+    };
+    let shared = report(&["--shared-layout", "3"]);
+    assert!(
+        shared.contains("layout of seed 3") && shared.contains("count tasks"),
+        "{shared}"
+    );
+    let drawn = report(&[]);
+    assert!(!drawn.contains("count tasks"), "{drawn}");
+    let _ = std::fs::remove_dir_all(&out);
 }
