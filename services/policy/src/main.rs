@@ -351,12 +351,13 @@ fn write_report(
     );
     if let Some(seed) = report.config.shared_layout {
         // Unperturbed, the episodes of a task share one start state: with a deterministic
-        // policy they are one episode repeated, and their interval overstates what is known.
+        // policy they differ only by the rounding of the batch they ran in, and their
+        // interval overstates what is known.
         table.push_str(&format!(
             "\nEvery episode starts from the layout of seed {seed}: unperturbed, the episodes of \
              a task start from the same state, so a deterministic policy (noise scale 0) \
-             repeats one episode per task and its rows count tasks, not independent \
-             episodes.\n"
+             repeats nearly the same episode in each and its rows count tasks, not \
+             independent episodes.\n"
         ));
     }
     println!("{heading}\n{table}");
