@@ -96,7 +96,7 @@ if [[ $stages == *,bench,* ]]; then
   log "bench: ours"
   # BENCH_ARGS: more `sgwam-trainer bench` flags (`--set train.pad_tokens_to_multiple=64`).
   timeout "$(within $((limit * 37 / 100)))" "$bin/sgwam-trainer" bench --device cuda --precision bf16 \
-    --batch "${BENCH_BATCHES:-12,16}" --warmup 2 --steps 4 \
+    --batch "${BENCH_BATCHES:-12,16}" --warmup 8 --steps 4 \
     --checkpointing "${BENCH_CHECKPOINTING:-off,decoder}" ${BENCH_ARGS:-} \
     --json-out "$out/ours.jsonl" >"$out/ours.txt" 2>&1
   echo "rc=$?" >>"$out/ours.txt"
@@ -109,7 +109,7 @@ if [[ $stages == *,bench,* ]]; then
   if [ "${BENCH_TORCH:-1}" = 1 ]; then
     log "bench: PyTorch reference"
     timeout "$(within $((limit * 30 / 100)))" python3 bench/pytorch_reference/sgwam_step.py --device cuda --dtype bf16 \
-      --batch ${BENCH_TORCH_BATCHES:-12 16} --warmup 2 --steps 4 --instruction-tokens 47 --json-out "$out/torch.json" >"$out/torch.txt" 2>&1
+      --batch ${BENCH_TORCH_BATCHES:-12 16} --warmup 8 --steps 4 --instruction-tokens 47 --json-out "$out/torch.json" >"$out/torch.txt" 2>&1
     echo "rc=$?" >>"$out/torch.txt"
   fi
   tail -n 30 "$out"/*.txt

@@ -45,7 +45,10 @@ pub struct BenchArgs {
     /// Per-GPU batch sizes to measure.
     #[arg(long, value_delimiter = ',', default_value = "12,16")]
     batch: Vec<usize>,
-    #[arg(long, default_value_t = 3)]
+    /// Untimed steps first. A fresh process loads CUDA kernels as they are first used and
+    /// fills its batch pipeline: with 2 the first configuration of a full-size run still
+    /// ran 6x its model step end to end, with 8 within 6 % (docs/measurements.md).
+    #[arg(long, default_value_t = 8)]
     warmup: u64,
     #[arg(long, default_value_t = 10)]
     steps: u64,

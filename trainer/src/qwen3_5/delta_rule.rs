@@ -114,7 +114,9 @@ pub fn unit_lower_inverse(system: &Tensor) -> Tensor {
         .narrow(-1, 0, size)
 }
 
-/// The form of the UT transform the layer runs on `device`.
+/// The form of the UT transform the layer runs on `device`: substitution everywhere. On an
+/// H200 at the full-size shape the blocked inverse, a hundred small kernels, took 8.3 ms
+/// against 3.2 ms forward and backward (docs/measurements.md).
 pub fn solve_for(_device: tch::Device) -> TriangularSolve {
     TriangularSolve::Substitution
 }
