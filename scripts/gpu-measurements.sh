@@ -9,7 +9,8 @@
 #            its EMA pass is also timed replayed from a CUDA graph; BENCH_ARGS adds flags to
 #            ours
 #   delta    the delta rule alone at that step's shape (sgwam-trainer delta-rule-bench): one
-#            chunk and 64-token chunks, each UT transform, and the transform alone
+#            chunk and 64-token chunks, each UT transform, and the transform alone; then one
+#            Gated DeltaNet layer whole and stage by stage (sgwam-trainer gdn-bench)
 #   ladder   a rung of the replication ladder (scripts/gpu-ladder.sh, configured by its own
 #            variables: RUNGS, SYNTH_ARGS, ...), within LADDER_LIMIT_S (470) or what is left,
 #            with the binaries of LADDER_BIN (default BIN_DIR); it packs into PACK_TO itself
@@ -86,6 +87,11 @@ if [[ $stages == *,delta,* ]]; then
     --batch 16 --seq 188 --heads 16 --key-dim 128 --value-dim 128 >"$out/delta_rule.txt" 2>&1
   echo "rc=$?" >>"$out/delta_rule.txt"
   cat "$out/delta_rule.txt"
+  # One full-size Gated DeltaNet layer, whole and stage by stage, at the same batch.
+  timeout "$(within 90)" "$bin/sgwam-trainer" gdn-bench --device cuda --dtype bf16 \
+    --preset qwen3.5-0.8b --batch 16 --seq 188 >"$out/gdn_layer.txt" 2>&1
+  echo "rc=$?" >>"$out/gdn_layer.txt"
+  cat "$out/gdn_layer.txt"
   pack delta
 fi
 

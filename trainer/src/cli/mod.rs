@@ -4,6 +4,7 @@ mod bench;
 mod delta_rule_bench;
 mod export;
 mod forward;
+mod gdn_bench;
 mod predict;
 mod probe;
 mod teacher_bench;
@@ -40,6 +41,8 @@ enum Command {
     TeacherBench(teacher_bench::TeacherBenchArgs),
     /// The gated delta rule as one chunk against 64-token chunks, forward and backward.
     DeltaRuleBench(delta_rule_bench::DeltaRuleBenchArgs),
+    /// One Gated DeltaNet layer, forward and backward, whole and stage by stage.
+    GdnBench(gdn_bench::GdnBenchArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -52,6 +55,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(args) => bench::run(args),
         Command::TeacherBench(args) => teacher_bench::run(args),
         Command::DeltaRuleBench(args) => delta_rule_bench::run(args),
+        Command::GdnBench(args) => gdn_bench::run(args),
     }
 }
 

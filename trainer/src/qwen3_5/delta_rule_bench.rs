@@ -105,7 +105,7 @@ fn random_inputs(shape: DeltaRuleShape, kind: Kind, device: Device) -> [Tensor; 
 }
 
 /// Mean milliseconds of `pass` over `iterations` after `warmup`, synchronising around them.
-fn mean_ms(device: Device, warmup: u32, iterations: u32, mut pass: impl FnMut()) -> f64 {
+pub(crate) fn mean_ms(device: Device, warmup: u32, iterations: u32, mut pass: impl FnMut()) -> f64 {
     for _ in 0..warmup {
         pass();
     }

@@ -8,6 +8,7 @@ pub mod decoder;
 pub mod delta_rule;
 pub mod delta_rule_bench;
 pub mod gated_delta_net;
+pub mod gated_delta_net_bench;
 pub mod layout;
 pub mod mlp;
 pub mod model;
