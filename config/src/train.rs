@@ -408,6 +408,38 @@ impl TrainConfig {
 mod tests {
     use super::*;
 
+    /// The committed training configs (examples/ladder, examples/long-run) parse and pass the
+    /// checks a job's config passes, with the teacher cache their commands set (`--set
+    /// data.teacher_cache=URL`), so a doc's command that names one does not fail on it.
+    #[test]
+    fn every_committed_training_config_is_valid() {
+        let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+        let with_cache = |path: &Path| {
+            let text = std::fs::read_to_string(path).unwrap();
+            let baseline = ["kind: state_mlp", "kind: pixel_resnet"];
+            let overrides = if !baseline.iter().any(|kind| text.contains(kind)) {
+                vec![("data.teacher_cache".to_string(), "runs/cache".to_string())]
+            } else {
+                Vec::new()
+            };
+            TrainConfig::from_file_with_overrides(path, &overrides)
+                .unwrap_or_else(|err| panic!("{err}"))
+        };
+        let mut checked = Vec::new();
+        for dir in ["ladder", "long-run"] {
+            for entry in std::fs::read_dir(examples.join(dir)).unwrap() {
+                let path = entry.unwrap().path();
+                if path.extension().is_some_and(|ext| ext == "yaml") {
+                    with_cache(&path);
+                    checked.push(path);
+                }
+            }
+        }
+        assert!(checked.len() >= 5, "{checked:?}");
+        let ladder = with_cache(&examples.join("ladder/sgwam_small.yaml"));
+        assert_eq!(ladder.model.action_expert.flow_samples, 16);
+    }
+
     #[test]
     fn yaml_overrides_keep_the_other_defaults() {
         let config = TrainConfig::from_yaml_str(

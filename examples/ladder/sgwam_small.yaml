@@ -1,8 +1,8 @@
 # Rung 3 of the ladder (docs/replication.md): the small SG-WAM with a backbone that can
 # localise (`tiny-2d`: every head dimension rotates, base 1e4, t/h/w sections [6, 5, 5]; the
 # vision position embedding starts at the scale of its patch features), an expert of 4 blocks
-# (2 cross-attending to the VLM context), and the paper's inputs: both views and the
-# instruction, no proprioception.
+# (2 cross-attending to the VLM context) trained on 16 flow draws per chunk, and the paper's
+# inputs: both views and the instruction, no proprioception.
 #
 #   sgwam-dataset synth --out runs/ladder/store --episodes 2000 --image-size 128 --geometry-teacher 64
 #   sgwam-trainer train --config examples/ladder/sgwam_small.yaml --out runs/ladder/sgwam \
@@ -20,6 +20,9 @@ model:
     depth: 4
     heads: 4
     tau_sampling: {kind: beta, alpha: 1.5, beta: 1.0, s: 0.999}
+    # 16 (τ, ε) draws per chunk against one VLM context: the same objective as the paper's one
+    # draw, with grasp 30 % against 8 % in the moved one-scene check (docs/replication.md).
+    flow_samples: 16
     inference_noise_scale: 0.0
 optim:
   lr_vlm: 3.0e-4
