@@ -3,7 +3,8 @@
 #
 # 1. Creates the project's own Python environment in .venv with the exact libtorch the
 #    Rust crates link (torch 2.11.0, the release tch 0.24.0 is built for) and the Python
-#    packages the parity tests use (transformers is the Qwen3.5 reference).
+#    packages the parity tests use (transformers is the Qwen3.5 reference); for the tests
+#    (not the demo set-up), Azurite from npm into .venv/azurite.
 # 2. Installs Debian's libhdf5 when it is missing (the LIBERO importer is in the default
 #    build; scripts/importer-deps.sh, root).
 # 3. Builds the workspace's binaries (debug profile), what every command runs; the test
@@ -44,6 +45,14 @@ if [ -n "$nccl_lib" ] && [ -e "$nccl_lib" ]; then
   ln -sfn "$nccl_lib" .venv/nccl/libnccl.so
 fi
 echo "setup: .venv ready (torch $torch_version at $torch_dir)"
+# The object-store tests run a local Azure Blob Storage emulator (tests/src/azure.rs); the
+# S3 server is moto's, from requirements.txt.
+azurite_version=3.35.0
+if [ "$scope" = all ] && [ "$(cat .venv/azurite/version 2>/dev/null)" != "$azurite_version" ]; then
+  command -v npm >/dev/null || { echo "setup: the tests need npm (Node.js) for Azurite" >&2; exit 1; }
+  npm install --prefix .venv/azurite --no-audit --no-fund --silent "azurite@$azurite_version"
+  echo "$azurite_version" >.venv/azurite/version
+fi
 
 scripts/importer-deps.sh hdf5
 cargo build "${build[@]}"

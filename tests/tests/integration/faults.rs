@@ -20,6 +20,8 @@ use sgwam_proto::v1::{
     DeviceKind, GetMetricsRequest, JobSpec, JobState, ListCheckpointsRequest, ListJobsRequest,
     SeriesPoint, TrainingConfig,
 };
+use sgwam_tests::TestStore;
+use sgwam_tests::azure::AzuriteServer;
 use sgwam_tests::cluster::{Cluster, JobClient, binary, job, submit, terminal, wait_for};
 use sgwam_tests::read_tensors;
 use sgwam_tests::s3::S3Server;
@@ -477,10 +479,10 @@ async fn a_coordinator_killed_and_restarted_mid_job_loses_nothing() {
     );
 }
 
-/// A root on the test's S3 server, opened in this process.
-fn s3_root(s3: &S3Server, prefix: &str) -> (CheckpointRoot, StoreLocation) {
-    let location = StoreLocation::open_with_options(&s3.url(prefix), false, &s3.options())
-        .expect("the S3 server's bucket");
+/// A root on a test's object-store server, opened in this process.
+fn store_root(store: &dyn TestStore, prefix: &str) -> (CheckpointRoot, StoreLocation) {
+    let location = StoreLocation::open_with_options(&store.url(prefix), false, &store.options())
+        .expect("the server's bucket");
     (CheckpointRoot::Remote(location.clone()), location)
 }
 
@@ -579,14 +581,14 @@ async fn a_job_checkpointing_to_s3_resumes_from_s3_after_a_kill_and_retires_ther
     );
 }
 
-/// `sgwam-trainer train` with `args` (the demo config), its AWS settings from `s3`.
-fn trainer_cli(s3: &S3Server, args: &[&str]) {
+/// `sgwam-trainer train` with `args` (the demo config), its store settings from `store`.
+fn trainer_cli(store: &dyn TestStore, args: &[&str]) {
     let output = std::process::Command::new(binary("sgwam-trainer"))
         .arg("train")
         .args(["--device", "cpu", "--set", "train.batch_size=2", "--set"])
         .args(["optim.warmup_steps=1", "--set", "train.checkpoint_every=2"])
         .args(args)
-        .envs(s3.env())
+        .envs(store.env())
         .output()
         .expect("running sgwam-trainer");
     assert!(
@@ -599,18 +601,26 @@ fn trainer_cli(s3: &S3Server, args: &[&str]) {
 
 #[test]
 fn the_trainer_cli_stops_and_resumes_on_s3_with_its_metrics_file_continued() {
-    let s3 = S3Server::start("sgwam-cli");
-    let local = std::env::temp_dir().join(format!("sgwam-cli-s3-{}", std::process::id()));
+    stops_and_resumes_on(&S3Server::start("sgwam-cli"), "s3");
+}
+
+#[test]
+fn the_trainer_cli_stops_and_resumes_on_azure_with_its_metrics_file_continued() {
+    stops_and_resumes_on(&AzuriteServer::start("sgwam-cli"), "azure");
+}
+
+/// Two runs (4 steps, then resumed to 6) in a local directory and on `store`, compared.
+fn stops_and_resumes_on(store: &dyn TestStore, name: &str) {
+    let local = std::env::temp_dir().join(format!("sgwam-cli-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&local);
-    // The same two runs (4 steps, then resumed to 6) in a local directory and on S3: a
-    // resume that missed its checkpoint would train from scratch and end elsewhere.
-    let run = s3.url("runs/demo");
+    // A resume that missed its checkpoint would train from scratch and end elsewhere.
+    let run = store.url("runs/demo");
     for out in [local.to_str().unwrap(), run.as_str()] {
-        trainer_cli(&s3, &["--out", out, "--steps", "4"]);
-        trainer_cli(&s3, &["--out", out, "--steps", "6", "--resume"]);
+        trainer_cli(store, &["--out", out, "--steps", "4"]);
+        trainer_cli(store, &["--out", out, "--steps", "6", "--resume"]);
     }
 
-    let (root, location) = s3_root(&s3, "runs/demo");
+    let (root, location) = store_root(store, "runs/demo");
     let checkpoints = root.child("checkpoints");
     assert_eq!(
         checkpoints.steps().unwrap(),
