@@ -1,18 +1,16 @@
 //! A real Azure Blob Storage emulator on loopback for the object-store tests: Azurite from
 //! `.venv/azurite` (`scripts/setup.sh` installs it from npm), on a free port, with one
-//! container, killed on drop. Processes reach it through [`AzuriteServer::env`]
-//! (`object_store`'s emulator settings); code in the test process through
-//! [`AzuriteServer::options`].
+//! container, killed on drop. Processes reach it through its [`TestStore::env`]; code in the
+//! test process through [`TestStore::options`].
 
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant, SystemTime};
+use std::time::SystemTime;
 
 use base64::Engine;
 use hmac::{Hmac, Mac};
 
+use crate::object_store_server::{TestStore, create_once_up, free_port, status_line};
 use crate::repo_root;
 
 /// The emulator's well-known account and key (the same in every Azurite).
@@ -48,10 +46,7 @@ impl AzuriteServer {
             "Azurite is not installed at {}: run scripts/setup.sh (it installs it with npm)",
             binary.display()
         );
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|listener| listener.local_addr())
-            .map(|address| address.port())
-            .expect("a free loopback port");
+        let port = free_port();
         let data =
             std::env::temp_dir().join(format!("sgwam-azurite-{}-{port}", std::process::id()));
         let child = Command::new(&binary)
@@ -78,52 +73,9 @@ impl AzuriteServer {
         format!("http://127.0.0.1:{}", self.port)
     }
 
-    /// `az://<container>/<prefix>`.
-    pub fn url(&self, prefix: &str) -> String {
-        format!("az://{}/{}", self.container, prefix.trim_matches('/'))
-    }
-
-    /// The environment with which `object_store` (in a spawned binary) reaches the emulator:
-    /// its account, key and path-style endpoint over plain HTTP.
-    pub fn env(&self) -> Vec<(String, String)> {
-        [
-            ("AZURE_STORAGE_ACCOUNT_NAME", ACCOUNT.to_string()),
-            ("AZURE_STORAGE_ACCOUNT_KEY", ACCOUNT_KEY.to_string()),
-            (
-                "AZURE_STORAGE_ENDPOINT",
-                format!("{}/{ACCOUNT}", self.endpoint()),
-            ),
-            ("AZURE_ALLOW_HTTP", "true".to_string()),
-        ]
-        .into_iter()
-        .map(|(key, value)| (key.to_string(), value))
-        .collect()
-    }
-
-    /// The same settings as `object_store` builder options, for
-    /// `StoreLocation::open_with_options` in the test process.
-    pub fn options(&self) -> Vec<(String, String)> {
-        self.env()
-            .into_iter()
-            .map(|(key, value)| (key.to_ascii_lowercase(), value))
-            .collect()
-    }
-
     /// Creates the container once the emulator answers.
     fn create_container(&self) {
-        let deadline = Instant::now() + Duration::from_secs(60);
-        loop {
-            match self.put_container() {
-                Ok(status) if status.split_whitespace().nth(1) == Some("201") => return,
-                Ok(status) => panic!("Azurite refused to create {}: {status}", self.container),
-                Err(err) => assert!(
-                    Instant::now() < deadline,
-                    "Azurite did not answer on port {} within 60 s: {err}",
-                    self.port
-                ),
-            }
-            std::thread::sleep(Duration::from_millis(200));
-        }
+        create_once_up("Azurite", self.port, "201", || self.put_container());
     }
 
     /// `PUT /<account>/<container>?restype=container`, signed with the account key (Shared
@@ -142,18 +94,37 @@ impl AzuriteServer {
         mac.update(to_sign.as_bytes());
         let signature =
             base64::engine::general_purpose::STANDARD.encode(mac.finalize().into_bytes());
-        let mut stream = TcpStream::connect(("127.0.0.1", self.port))?;
-        stream.set_read_timeout(Some(Duration::from_secs(10)))?;
-        write!(
-            stream,
+        let request = format!(
             "PUT /{ACCOUNT}/{}?restype=container HTTP/1.1\r\nHost: 127.0.0.1:{}\r\n\
              x-ms-date: {date}\r\nx-ms-version: {API_VERSION}\r\n\
              Authorization: SharedKey {ACCOUNT}:{signature}\r\nContent-Length: 0\r\n\
              Connection: close\r\n\r\n",
             self.container, self.port
-        )?;
-        let mut answer = String::new();
-        stream.read_to_string(&mut answer)?;
-        Ok(answer.lines().next().unwrap_or_default().to_string())
+        );
+        status_line(self.port, &request)
+    }
+}
+
+impl TestStore for AzuriteServer {
+    /// `az://<container>/<prefix>`.
+    fn url(&self, prefix: &str) -> String {
+        format!("az://{}/{}", self.container, prefix.trim_matches('/'))
+    }
+
+    /// The environment with which `object_store` (in a spawned binary) reaches the emulator:
+    /// its account, key and path-style endpoint over plain HTTP.
+    fn env(&self) -> Vec<(String, String)> {
+        [
+            ("AZURE_STORAGE_ACCOUNT_NAME", ACCOUNT.to_string()),
+            ("AZURE_STORAGE_ACCOUNT_KEY", ACCOUNT_KEY.to_string()),
+            (
+                "AZURE_STORAGE_ENDPOINT",
+                format!("{}/{ACCOUNT}", self.endpoint()),
+            ),
+            ("AZURE_ALLOW_HTTP", "true".to_string()),
+        ]
+        .into_iter()
+        .map(|(key, value)| (key.to_string(), value))
+        .collect()
     }
 }

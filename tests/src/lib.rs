@@ -15,40 +15,10 @@ use tch::{Kind, Tensor};
 
 pub mod azure;
 pub mod cluster;
+pub mod object_store_server;
 pub mod s3;
 
-/// A local object-store server the tests write to through `object_store`: the URL of a
-/// prefix in it, the environment a spawned binary reaches it with, and the same settings as
-/// builder options for the test process.
-pub trait TestStore {
-    fn url(&self, prefix: &str) -> String;
-    fn env(&self) -> Vec<(String, String)>;
-    fn options(&self) -> Vec<(String, String)>;
-}
-
-impl TestStore for s3::S3Server {
-    fn url(&self, prefix: &str) -> String {
-        s3::S3Server::url(self, prefix)
-    }
-    fn env(&self) -> Vec<(String, String)> {
-        s3::S3Server::env(self)
-    }
-    fn options(&self) -> Vec<(String, String)> {
-        s3::S3Server::options(self)
-    }
-}
-
-impl TestStore for azure::AzuriteServer {
-    fn url(&self, prefix: &str) -> String {
-        azure::AzuriteServer::url(self, prefix)
-    }
-    fn env(&self) -> Vec<(String, String)> {
-        azure::AzuriteServer::env(self)
-    }
-    fn options(&self) -> Vec<(String, String)> {
-        azure::AzuriteServer::options(self)
-    }
-}
+pub use object_store_server::TestStore;
 
 /// The repository root.
 pub fn repo_root() -> PathBuf {

@@ -1,13 +1,11 @@
 //! A real S3-compatible server on loopback for the object-store tests: moto's server from the
 //! project's `.venv` (`scripts/setup.sh` installs it), on a free port, with one bucket, killed
-//! on drop. Processes reach it through the `AWS_*` variables of [`S3Server::env`]; code in the
-//! test process through [`S3Server::options`].
+//! on drop. Processes reach it through the `AWS_*` variables of its [`TestStore::env`]; code
+//! in the test process through [`TestStore::options`].
 
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
 
+use crate::object_store_server::{TestStore, create_once_up, free_port, status_line};
 use crate::venv_python;
 
 /// A running moto S3 server with one bucket.
@@ -41,10 +39,7 @@ impl S3Server {
              scripts/requirements.txt, which pins moto[server])",
             python.display()
         );
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|listener| listener.local_addr())
-            .map(|address| address.port())
-            .expect("a free loopback port");
+        let port = free_port();
         let child = Command::new(&python)
             .args([
                 "-m",
@@ -72,13 +67,26 @@ impl S3Server {
         format!("http://127.0.0.1:{}", self.port)
     }
 
+    /// Creates the bucket once the server answers (it takes a few seconds to start).
+    fn create_bucket(&self) {
+        let request = format!(
+            "PUT /{} HTTP/1.1\r\nHost: 127.0.0.1:{}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n",
+            self.bucket, self.port
+        );
+        create_once_up("moto's S3 server", self.port, "200", || {
+            status_line(self.port, &request)
+        });
+    }
+}
+
+impl TestStore for S3Server {
     /// `s3://<bucket>/<prefix>`.
-    pub fn url(&self, prefix: &str) -> String {
+    fn url(&self, prefix: &str) -> String {
         format!("s3://{}/{}", self.bucket, prefix.trim_matches('/'))
     }
 
     /// The environment with which `object_store` (in a spawned binary) reaches the server.
-    pub fn env(&self) -> Vec<(String, String)> {
+    fn env(&self) -> Vec<(String, String)> {
         [
             ("AWS_ENDPOINT", self.endpoint()),
             ("AWS_ALLOW_HTTP", "true".into()),
@@ -89,45 +97,5 @@ impl S3Server {
         .into_iter()
         .map(|(key, value)| (key.to_string(), value))
         .collect()
-    }
-
-    /// The same settings as `object_store` builder options, for
-    /// `StoreLocation::open_with_options` in the test process.
-    pub fn options(&self) -> Vec<(String, String)> {
-        self.env()
-            .into_iter()
-            .map(|(key, value)| (key.to_ascii_lowercase(), value))
-            .collect()
-    }
-
-    /// Creates the bucket once the server answers (it takes a few seconds to start).
-    fn create_bucket(&self) {
-        let deadline = Instant::now() + Duration::from_secs(60);
-        loop {
-            match self.put_bucket() {
-                Ok(status) if status.split_whitespace().nth(1) == Some("200") => return,
-                Ok(status) => panic!("moto refused to create bucket {}: {status}", self.bucket),
-                Err(err) => assert!(
-                    Instant::now() < deadline,
-                    "moto's S3 server did not answer on port {} within 60 s: {err}",
-                    self.port
-                ),
-            }
-            std::thread::sleep(Duration::from_millis(200));
-        }
-    }
-
-    /// `PUT /<bucket>`; the status line of the answer.
-    fn put_bucket(&self) -> std::io::Result<String> {
-        let mut stream = TcpStream::connect(("127.0.0.1", self.port))?;
-        stream.set_read_timeout(Some(Duration::from_secs(10)))?;
-        write!(
-            stream,
-            "PUT /{} HTTP/1.1\r\nHost: 127.0.0.1:{}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n",
-            self.bucket, self.port
-        )?;
-        let mut answer = String::new();
-        stream.read_to_string(&mut answer)?;
-        Ok(answer.lines().next().unwrap_or_default().to_string())
     }
 }
