@@ -49,7 +49,12 @@ echo "setup: .venv ready (torch $torch_version at $torch_dir)"
 # S3 server is moto's, from requirements.txt.
 azurite_version=3.35.0
 if [ "$scope" = all ] && [ "$(cat .venv/azurite/version 2>/dev/null)" != "$azurite_version" ]; then
-  command -v npm >/dev/null || { echo "setup: the tests need npm (Node.js) for Azurite" >&2; exit 1; }
+  if ! command -v npm >/dev/null; then
+    [ "$(id -u)" -eq 0 ] || { echo "setup: the tests need npm (Node.js) for Azurite; installing it needs root" >&2; exit 1; }
+    echo "setup: installing Debian's nodejs and npm (apt-get)" >&2
+    DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends nodejs npm >/dev/null
+  fi
   npm install --prefix .venv/azurite --no-audit --no-fund --silent "azurite@$azurite_version"
   echo "$azurite_version" >.venv/azurite/version
 fi
