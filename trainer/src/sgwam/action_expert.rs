@@ -192,22 +192,20 @@ impl ActionExpert {
     }
 
     /// τ `[B·K]` and ε `[B·K, H, action_dim]`, K = `flow_samples` draws for each sample
-    /// (sample-major), all drawn from that sample's own seed. A sample's draws do not depend
-    /// on the batch or rank it lands in, so a data-parallel run computes what a single process
-    /// with the whole batch computes; K = 1 draws what every earlier K = 1 run drew.
+    /// (sample-major), all drawn from that sample's own seed in two calls (its K times, then
+    /// its K noises), so the host's work grows with the batch, not with K. A sample's draws
+    /// do not depend on the batch or rank it lands in, so a data-parallel run computes what a
+    /// single process with the whole batch computes; K = 1 draws what every earlier K = 1 run
+    /// drew.
     pub fn sample_flow_noise(&self, seeds: &[i64], device: tch::Device) -> (Tensor, Tensor) {
-        let shape = [1, self.config.horizon, self.config.action_dim];
         let draws = self.config.flow_samples;
+        let shape = [draws, self.config.horizon, self.config.action_dim];
         let (taus, noises): (Vec<Tensor>, Vec<Tensor>) = seeds
             .iter()
-            .flat_map(|&seed| {
+            .map(|&seed| {
                 tch::manual_seed(seed);
-                (0..draws)
-                    .map(|_| {
-                        let tau = self.sample_tau(1, tch::Device::Cpu);
-                        (tau, Tensor::randn(shape, (Kind::Float, tch::Device::Cpu)))
-                    })
-                    .collect::<Vec<_>>()
+                let tau = self.sample_tau(draws, tch::Device::Cpu);
+                (tau, Tensor::randn(shape, (Kind::Float, tch::Device::Cpu)))
             })
             .unzip();
         (
@@ -341,10 +339,12 @@ mod tests {
         let got = loss.double_value(&[]);
         assert!((got - expected).abs() < 1e-5, "{got} against {expected}");
 
-        // A sample's first draw is the one K = 1 makes from its seed.
-        let (_vs1, single) = build(1);
-        let (tau1, noise1) = single.sample_flow_noise(&seeds, tch::Device::Cpu);
-        assert!(tau1.equal(&Tensor::stack(&[tau.get(0), tau.get(3)], 0)));
-        assert!(noise1.get(1).equal(&noise.get(3)));
+        // Each sample's draws come from its seed alone: the second sample's are the same
+        // whether or not the first is in the batch.
+        let (tau_alone, noise_alone) = expert.sample_flow_noise(&seeds[1..], tch::Device::Cpu);
+        assert!(tau_alone.equal(&tau.narrow(0, 3, 3)));
+        assert!(noise_alone.equal(&noise.narrow(0, 3, 3)));
+        // And the draws of one sample differ from each other.
+        assert!(!noise.get(0).equal(&noise.get(1)));
     }
 }
