@@ -12,8 +12,11 @@
 #            from there, for an A/B of one change; BENCH_LARGEST=N searches the largest
 #            batch that runs (up to N) with and without activation checkpointing
 #   delta    the delta rule alone at that step's shape (sgwam-trainer delta-rule-bench): one
-#            chunk and 64-token chunks, each UT transform, and the transform alone; then one
-#            Gated DeltaNet layer whole and stage by stage (sgwam-trainer gdn-bench)
+#            chunk and 64-token chunks, each UT transform, the fused chunk, and the transform
+#            alone, then at the ladder's small model's shape; then one Gated DeltaNet layer
+#            whole and stage by stage (sgwam-trainer gdn-bench)
+#   small    the ladder's small SG-WAM step (bench/ladder-small-gpu.sh), and from
+#            BASELINE_BIN too
 #   ladder   a rung of the replication ladder (scripts/gpu-ladder.sh, configured by its own
 #            variables: RUNGS, SYNTH_ARGS, ...), within LADDER_LIMIT_S (470) or what is left,
 #            with the binaries of LADDER_BIN (default BIN_DIR); it packs into PACK_TO itself
@@ -90,12 +93,30 @@ if [[ $stages == *,delta,* ]]; then
     --batch 16 --seq 188 --heads 16 --key-dim 128 --value-dim 128 >"$out/delta_rule.txt" 2>&1
   echo "rc=$?" >>"$out/delta_rule.txt"
   cat "$out/delta_rule.txt"
+  # The same at the ladder's small SG-WAM shape (batch 64, 4 heads of 32; its step runs fp32).
+  timeout "$(within 60)" "$bin/sgwam-trainer" delta-rule-bench --device cuda --dtype f32 \
+    --batch 64 --seq 188 --heads 4 --key-dim 32 --value-dim 32 >"$out/delta_rule_small.txt" 2>&1
+  echo "rc=$?" >>"$out/delta_rule_small.txt"
+  cat "$out/delta_rule_small.txt"
   # One full-size Gated DeltaNet layer, whole and stage by stage, at the same batch.
   timeout "$(within 90)" "$bin/sgwam-trainer" gdn-bench --device cuda --dtype bf16 \
     --preset qwen3.5-0.8b --batch 16 --seq 188 >"$out/gdn_layer.txt" 2>&1
   echo "rc=$?" >>"$out/gdn_layer.txt"
   cat "$out/gdn_layer.txt"
   pack delta
+fi
+
+if [[ $stages == *,small,* ]]; then
+  # The ladder's small SG-WAM step (bench/ladder-small-gpu.sh, SMALL_ROWS: fp32_64), from
+  # these binaries and, with BASELINE_BIN, from those too.
+  out=$work/small
+  mkdir -p "$out"
+  log "small: the ladder's model"
+  ROWS=${SMALL_ROWS:-fp32_64} BENCH_WARMUP=8 timeout "$(within 120)" bench/ladder-small-gpu.sh "$bin" "$out/ours"
+  if [ -n "${BASELINE_BIN:-}" ]; then
+    ROWS=${SMALL_ROWS:-fp32_64} BENCH_WARMUP=8 timeout "$(within 120)" bench/ladder-small-gpu.sh "$BASELINE_BIN" "$out/baseline"
+  fi
+  pack small
 fi
 
 if [[ $stages == *,bench,* ]]; then

@@ -3,7 +3,7 @@ include!("../build-support/link_libtorch.rs");
 fn main() {
     link_libtorch();
     compile_aten_ext();
-    compile_cuda_graph();
+    compile_cuda_parts();
 }
 
 /// Compiles `csrc/aten_ext.cpp` (the ATen functions tch does not bind: fused AdamW,
@@ -43,22 +43,14 @@ fn against_libtorch(root: &std::path::Path) -> cc::Build {
     build
 }
 
-/// Compiles `csrc/cuda_graph.cpp` (CUDA graphs) where libtorch has CUDA and the CUDA
-/// runtime's headers are found whole (the torch wheel's `nvidia` packages with
-/// `nvidia-cuda-crt`, which scripts/requirements.txt pins, or `CUDA_HOME`), and sets
-/// `cfg(sgwam_cuda)`; elsewhere the Rust side reports that the build has no CUDA.
-fn compile_cuda_graph() {
-    println!("cargo:rerun-if-changed=csrc/cuda_graph.cpp");
-    println!("cargo:rerun-if-env-changed=CUDA_HOME");
-    println!("cargo::rustc-check-cfg=cfg(sgwam_cuda)");
-    let Ok(lib_dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
-        return;
-    };
-    let lib = std::path::Path::new(&lib_dir);
+/// The CUDA runtime's headers, where libtorch (its lib folder `lib`) has CUDA and they are
+/// found whole: the torch wheel's `nvidia` packages with `nvidia-cuda-crt`, which
+/// scripts/requirements.txt pins, or `CUDA_HOME`.
+fn cuda_include(lib: &std::path::Path) -> Option<std::path::PathBuf> {
     if !lib.join("libtorch_cuda.so").exists() {
-        return;
+        return None;
     }
-    let root = lib.parent().expect("the libtorch lib folder has a parent");
+    let root = lib.parent()?;
     // `.venv/torch` links to the torch package; the CUDA headers sit beside it.
     let package = std::fs::canonicalize(root).unwrap_or_else(|_| root.to_path_buf());
     let site_packages = package.parent().map(std::path::Path::to_path_buf);
@@ -72,14 +64,43 @@ fn compile_cuda_graph() {
                 .ok()
                 .map(|home| std::path::Path::new(&home).join("include")),
         );
-    let Some(cuda_include) = candidates.into_iter().find(|dir| {
+    let found = candidates.into_iter().find(|dir| {
         dir.join("cuda_runtime_api.h").exists() && dir.join("crt/host_config.h").exists()
-    }) else {
-        println!("cargo:warning=libtorch has CUDA but no CUDA headers were found: no CUDA graphs");
+    });
+    if found.is_none() {
+        println!(
+            "cargo:warning=libtorch has CUDA but no CUDA headers were found: no CUDA graphs or delta-rule kernels"
+        );
+    }
+    found
+}
+
+/// Compiles `csrc/cuda_graph.cpp` (CUDA graphs) where [`cuda_include`] finds the headers,
+/// and sets `cfg(sgwam_cuda)`; elsewhere the Rust side reports that the build has no CUDA.
+/// `csrc/delta_rule.cpp` is compiled either way: its CUDA kernels only with the headers.
+fn compile_cuda_parts() {
+    println!("cargo:rerun-if-changed=csrc/cuda_graph.cpp");
+    println!("cargo:rerun-if-changed=csrc/delta_rule.cpp");
+    println!("cargo:rerun-if-env-changed=CUDA_HOME");
+    println!("cargo::rustc-check-cfg=cfg(sgwam_cuda)");
+    let Ok(lib_dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
+        return;
+    };
+    let lib = std::path::Path::new(&lib_dir);
+    let root = lib.parent().expect("the libtorch lib folder has a parent");
+    let cuda = cuda_include(lib);
+    let mut delta_rule = against_libtorch(root);
+    if let Some(include) = &cuda {
+        delta_rule.include(include).define("SGWAM_CUDA", None);
+    }
+    delta_rule
+        .file("csrc/delta_rule.cpp")
+        .compile("sgwam_delta_rule");
+    let Some(include) = cuda else {
         return;
     };
     against_libtorch(root)
-        .include(cuda_include)
+        .include(include)
         .file("csrc/cuda_graph.cpp")
         .compile("sgwam_cuda_graph");
     println!("cargo:rustc-link-lib=dylib=torch_cuda");

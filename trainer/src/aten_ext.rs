@@ -1,8 +1,9 @@
-#![allow(unsafe_code)] // FFI to csrc/aten_ext.cpp; every call is wrapped in a safe function here.
+#![allow(unsafe_code)] // FFI to csrc/aten_ext.cpp and csrc/delta_rule.cpp; every call is wrapped in a safe function here.
 
 //! Safe wrappers of the ATen functions in `trainer/csrc/aten_ext.cpp` that tch 0.24 does not
 //! bind: torch's fused AdamW, the `_foreach_*` operators, setting a gradient, the CUDA caching allocator's
-//! counters, and c10's CUDA sync-debug mode with a counter of the syncs it reports.
+//! counters, and c10's CUDA sync-debug mode with a counter of the syncs it reports; and the
+//! one-chunk delta rule of `trainer/csrc/delta_rule.cpp`, an autograd function of our own.
 //!
 //! On a GPU the per-parameter path launches about a dozen kernels for each of the policy's
 //! ~400 parameters every step; these launch a handful for all of them (what PyTorch's
@@ -101,6 +102,16 @@ unsafe extern "C" {
         err_len: usize,
     ) -> c_int;
     fn sgwam_cuda_syncs_take() -> i64;
+    fn sgwam_delta_rule_single_chunk(
+        query: *const C_tensor,
+        key: *const C_tensor,
+        value: *const C_tensor,
+        cum_decay: *const C_tensor,
+        beta: *const C_tensor,
+        out: *mut *mut C_tensor,
+        err: *mut c_char,
+        err_len: usize,
+    ) -> c_int;
 }
 
 /// The hyperparameters of one fused AdamW call (one parameter group).
@@ -318,6 +329,34 @@ pub fn cuda_sync_debug(mode: SyncDebug) -> Result<(), AtenError> {
 /// The host syncs counted since the last call (in [`SyncDebug::Warn`] mode).
 pub fn cuda_syncs_take() -> i64 {
     unsafe { sgwam_cuda_syncs_take() }
+}
+
+/// The gated delta rule over one chunk with a zero initial state, as one autograd function
+/// (`trainer/csrc/delta_rule.cpp`: the matrix products and, on CUDA, two kernels of its own
+/// compiled at run time): `query`, `key` `[N, C, d_k]` (normalised and scaled), `value`
+/// `[N, C, d_v]`, the cumulative log-decay `cum_decay` and `beta` `[N, C]`, all float32 on
+/// one device, C at most 256. Returns `[N, C, d_v]`.
+pub fn delta_rule_single_chunk(
+    query: &Tensor,
+    key: &Tensor,
+    value: &Tensor,
+    cum_decay: &Tensor,
+    beta: &Tensor,
+) -> Result<Tensor, AtenError> {
+    let mut out = std::ptr::null_mut();
+    checked("delta_rule_single_chunk", |err, len| unsafe {
+        sgwam_delta_rule_single_chunk(
+            query.as_ptr(),
+            key.as_ptr(),
+            value.as_ptr(),
+            cum_decay.as_ptr(),
+            beta.as_ptr(),
+            &mut out,
+            err,
+            len,
+        )
+    })?;
+    Ok(unsafe { Tensor::from_ptr(out) })
 }
 
 fn ptrs(tensors: &[&Tensor]) -> Vec<*const C_tensor> {

@@ -22,7 +22,8 @@
 //! - [`serving`]: the deployed policy from a checkpoint or an export: training preprocessing
 //!   in, action chunks in the store's units out.
 //! - [`aten_ext`]: ATen functions tch does not bind (fused AdamW, `_foreach_*`, allocator
-//!   counters, CUDA sync accounting), compiled from `csrc/aten_ext.cpp`.
+//!   counters, CUDA sync accounting), compiled from `csrc/aten_ext.cpp`, and the one-chunk
+//!   gated delta rule as an autograd function of its own (`csrc/delta_rule.cpp`).
 //! - [`cuda_graph`]: CUDA graphs (`csrc/cuda_graph.cpp`, built where libtorch has CUDA).
 //! - [`profiler`]: counts of the operators, kernel launches and GPU kernels a piece of work
 //!   runs, from libtorch's Kineto profiler (`csrc/profiler.cpp`).

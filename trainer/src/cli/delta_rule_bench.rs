@@ -40,9 +40,9 @@ pub fn run(args: DeltaRuleBenchArgs) -> anyhow::Result<()> {
         device, kind, args.batch, args.heads, args.key_dim, args.value_dim
     );
     println!(
-        "| tokens | chunk | UT transform | forward + backward | transform alone | max |diff| from 64 by substitution |"
+        "| tokens | chunk | UT transform | forward + backward | transform alone | max |diff| from 64 by substitution | relative |"
     );
-    println!("|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|");
     for &seq in &args.seq {
         anyhow::ensure!(seq > 0, "--seq: lengths must be positive, got {seq}");
         let shape = DeltaRuleShape {
@@ -53,9 +53,12 @@ pub fn run(args: DeltaRuleBenchArgs) -> anyhow::Result<()> {
             value_dim: args.value_dim,
         };
         for row in compare_chunk_sizes(shape, kind, device, args.warmup, args.iterations) {
+            let transform = row
+                .transform_ms
+                .map_or_else(|| "-".to_owned(), |ms| format!("{ms:.3} ms"));
             println!(
-                "| {seq} | {} | {:?} | {:.3} ms | {:.3} ms | {:.2e} |",
-                row.chunk_size, row.solve, row.ms, row.transform_ms, row.max_abs_diff
+                "| {seq} | {} | {:?} | {:.3} ms | {transform} | {:.2e} | {:.2e} |",
+                row.chunk_size, row.solve, row.ms, row.max_abs_diff, row.max_rel_diff
             );
         }
     }

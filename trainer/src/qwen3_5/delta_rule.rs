@@ -52,6 +52,12 @@ pub enum TriangularSolve {
     /// The inverse itself by blocks ([`unit_lower_inverse`]), then matrix products: the
     /// flash-linear-attention form, all batched matrix products after 16 small row updates.
     BlockedInverse,
+    /// For a single chunk, the whole chunk as one autograd function with its own backward
+    /// ([`crate::aten_ext::delta_rule_single_chunk`]): five matrix products forward, eight
+    /// backward, and on CUDA two kernels of its own for the masks, the decays, the inverse and
+    /// the sums, where the composed form records some forty operators. Several chunks
+    /// substitute.
+    Fused,
 }
 
 /// Side of the diagonal blocks [`unit_lower_inverse`] inverts row by row.
@@ -116,11 +122,16 @@ pub fn unit_lower_inverse(system: &Tensor) -> Tensor {
         .narrow(-1, 0, size)
 }
 
-/// The form of the UT transform the layer runs on `device`: substitution everywhere. On an
-/// H200 at the full-size shape the blocked inverse, a hundred small kernels, took 8.3 ms
-/// against 3.2 ms forward and backward (docs/measurements.md).
-pub fn solve_for(_device: tch::Device) -> TriangularSolve {
-    TriangularSolve::Substitution
+/// The form of the UT transform the layer runs on `device`: on a GPU the fused chunk (where
+/// the sequence is one chunk, [`chunk_size_for`]), elsewhere substitution. On an H200 at the
+/// full-size shape the blocked inverse, a hundred small kernels, took 8.3 ms against 3.2 ms
+/// forward and backward (docs/measurements.md).
+pub fn solve_for(device: tch::Device) -> TriangularSolve {
+    if device.is_cuda() {
+        TriangularSolve::Fused
+    } else {
+        TriangularSolve::Substitution
+    }
 }
 
 /// Inputs in the layout the layer produces them: `q`, `k` `[B, T, H, d_k]`, `v` `[B, T, H, d_v]`,
@@ -179,6 +190,31 @@ pub fn chunked_gated_delta_rule(
     let (query, key, value) = (pad_time(&query), pad_time(&key), pad_time(&value));
     let (beta, g) = (beta.constant_pad_nd([0, pad]), g.constant_pad_nd([0, pad]));
 
+    // `[B, H, T_padded, d_v]` -> `[B, T, H, d_v]` in the inputs' kind.
+    let finish = |outputs: Tensor| {
+        outputs
+            .narrow(2, 0, seq_len)
+            .transpose(1, 2)
+            .contiguous()
+            .to_kind(output_kind)
+    };
+    let cum_decay = g
+        .reshape([batch, heads, n_chunks, chunk_size])
+        .cumsum(-1, Kind::Float);
+
+    if n_chunks == 1 && solve == TriangularSolve::Fused {
+        let rows = |x: &Tensor| x.reshape([batch * heads, chunk_size, -1]);
+        // Like any tch operator, a failure here is a panic (a bad shape or device).
+        let fused = crate::aten_ext::delta_rule_single_chunk(
+            &rows(&query),
+            &rows(&key),
+            &rows(&value),
+            &cum_decay.reshape([batch * heads, chunk_size]),
+            &beta.reshape([batch * heads, chunk_size]),
+        )
+        .unwrap_or_else(|error| panic!("{error}"));
+        return finish(fused.reshape([batch, heads, chunk_size, v_dim]));
+    }
     let v_beta = &value * beta.unsqueeze(-1);
     let k_beta = &key * beta.unsqueeze(-1);
     let chunked = |x: &Tensor| x.reshape([batch, heads, n_chunks, chunk_size, -1]);
@@ -188,10 +224,6 @@ pub fn chunked_gated_delta_rule(
         chunked(&k_beta),
         chunked(&v_beta),
     );
-    let cum_decay = g
-        .reshape([batch, heads, n_chunks, chunk_size])
-        .cumsum(-1, Kind::Float);
-
     // exp(c_i - c_j) for j <= i, zero above the diagonal.
     let strictly_upper =
         Tensor::ones([chunk_size, chunk_size], (Kind::Bool, query.device())).triu(1);
@@ -209,14 +241,6 @@ pub fn chunked_gated_delta_rule(
         None => ut_system.linalg_solve_triangular(rhs, false, true, true),
     };
     let new_values = apply_ut(&v_beta);
-    // `[B, H, T_padded, d_v]` -> `[B, T, H, d_v]` in the inputs' kind.
-    let finish = |outputs: Tensor| {
-        outputs
-            .narrow(2, 0, seq_len)
-            .transpose(1, 2)
-            .contiguous()
-            .to_kind(output_kind)
-    };
     if n_chunks == 1 {
         // The state is zero throughout: the output is the intra-chunk term alone.
         return finish(intra_chunk.matmul(&new_values).squeeze_dim(2));
@@ -421,6 +445,27 @@ mod tests {
         assert!(query.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0);
     }
 
+    /// The fused form's edges: one token, a chunk exactly full, and padding inside the chunk.
+    #[test]
+    fn the_fused_chunk_matches_the_recurrence_at_its_edges() {
+        for seq_len in [1, 63, 64, 100] {
+            let [query, key, value, g, beta] = random_inputs(seq_len, 11);
+            let inputs = DeltaRuleInputs {
+                query: &query,
+                key: &key,
+                value: &value,
+                g: &g,
+                beta: &beta,
+            };
+            let chunk = single_chunk_size(seq_len).unwrap();
+            let fused = chunked_gated_delta_rule(&inputs, chunk, TriangularSolve::Fused);
+            let recurrent = recurrent_gated_delta_rule(&inputs);
+            assert_eq!(fused.size(), recurrent.size());
+            let diff = max_abs_diff(&fused, &recurrent);
+            assert!(diff < 1e-5, "T={seq_len}: max |diff| {diff}");
+        }
+    }
+
     #[test]
     fn short_sequences_are_one_chunk_on_a_gpu() {
         let gpu = tch::Device::Cuda(0);
@@ -434,7 +479,9 @@ mod tests {
         assert_eq!(single_chunk_size(300), None);
     }
 
-    /// One chunk and chunks of 64, by either solve, are the same function, gradients included.
+    /// One chunk and chunks of 64, by every solve, are the same function, gradients included
+    /// (the fused form on the CPU: its autograd function and backward with the ATen forms of
+    /// its two kernels).
     #[test]
     fn one_chunk_matches_chunks_of_64_with_gradients() {
         let run = |chunk: i64, solve: TriangularSolve| {
@@ -465,6 +512,8 @@ mod tests {
                 TriangularSolve::BlockedInverse,
             ),
             (CHUNK_SIZE, TriangularSolve::BlockedInverse),
+            (single_chunk_size(150).unwrap(), TriangularSolve::Fused),
+            (CHUNK_SIZE, TriangularSolve::Fused),
         ] {
             let (one, one_grads) = run(chunk, solve);
             assert!(max_abs_diff(&one, &many) < 1e-5, "{chunk} {solve:?}");

@@ -35,16 +35,21 @@ pub struct RuleTiming {
     /// Mean over the timed iterations, milliseconds.
     pub ms: f64,
     /// The UT transform alone at this chunk length (forward and backward, fp32 as the rule
-    /// runs it, applied to the value right-hand sides), milliseconds.
-    pub transform_ms: f64,
+    /// runs it, applied to the value right-hand sides), milliseconds; none for the fused
+    /// chunk, whose transform is inside its own kernel.
+    pub transform_ms: Option<f64>,
     /// Largest |difference| of the output and of the gradients of q, k, v, g and beta from
     /// the 64-token chunks with substitution.
     pub max_abs_diff: f64,
+    /// The same, each tensor's difference relative to its largest |value| in the reference:
+    /// the largest of the six.
+    pub max_rel_diff: f64,
 }
 
 /// Times `warmup + iterations` forward and backward passes of 64-token chunks and, where the
 /// model runs it ([`single_chunk_size`]), of the sequence as one chunk, each with both
-/// solves; the first row is the 64-token chunks with substitution, the reference.
+/// solves, and the one chunk fused; the first row is the 64-token chunks with substitution,
+/// the reference.
 pub fn compare_chunk_sizes(
     shape: DeltaRuleShape,
     kind: Kind,
@@ -58,26 +63,36 @@ pub fn compare_chunk_sizes(
     let mut reference: Option<Vec<Tensor>> = None;
     let mut rows = Vec::new();
     for chunk_size in chunks {
-        for solve in [
+        let mut solves = vec![
             TriangularSolve::Substitution,
             TriangularSolve::BlockedInverse,
-        ] {
+        ];
+        if chunk_size >= shape.seq {
+            solves.push(TriangularSolve::Fused);
+        }
+        for solve in solves {
             let (ms, out) = time(&inputs, chunk_size, solve, device, warmup, iterations);
-            let max_abs_diff = match &reference {
+            let diffs: Vec<(f64, f64)> = match &reference {
                 Some(reference) => reference
                     .iter()
                     .zip(&out)
-                    .map(|(a, b)| (a - b).abs().max().double_value(&[]))
-                    .fold(0.0, f64::max),
-                None => 0.0,
+                    .map(|(r, x)| {
+                        let diff = (x - r).abs().max().double_value(&[]);
+                        (diff, diff / r.abs().max().double_value(&[]).max(1e-30))
+                    })
+                    .collect(),
+                None => vec![(0.0, 0.0)],
             };
             reference.get_or_insert(out);
+            let transform_ms = (solve != TriangularSolve::Fused)
+                .then(|| time_transform(shape, chunk_size, solve, device, warmup, iterations));
             rows.push(RuleTiming {
                 chunk_size,
                 solve,
                 ms,
-                transform_ms: time_transform(shape, chunk_size, solve, device, warmup, iterations),
-                max_abs_diff,
+                transform_ms,
+                max_abs_diff: diffs.iter().map(|d| d.0).fold(0.0, f64::max),
+                max_rel_diff: diffs.iter().map(|d| d.1).fold(0.0, f64::max),
             });
         }
     }
@@ -185,6 +200,7 @@ fn time_transform(
                 system.linalg_solve_triangular(&rhs, false, true, true)
             }
             TriangularSolve::BlockedInverse => unit_lower_inverse(&system).matmul(&rhs),
+            TriangularSolve::Fused => unreachable!("the fused chunk has no transform of its own"),
         };
         solved.square().sum(Kind::Float).backward();
     })
@@ -206,20 +222,26 @@ mod tests {
         let rows = compare_chunk_sizes(shape, Kind::Float, Device::Cpu, 1, 2);
         let pairs: Vec<(i64, TriangularSolve)> =
             rows.iter().map(|r| (r.chunk_size, r.solve)).collect();
-        use TriangularSolve::{BlockedInverse, Substitution};
+        use TriangularSolve::{BlockedInverse, Fused, Substitution};
         assert_eq!(
             pairs,
             [
                 (64, Substitution),
                 (64, BlockedInverse),
                 (192, Substitution),
-                (192, BlockedInverse)
+                (192, BlockedInverse),
+                (192, Fused)
             ]
         );
         assert_eq!(rows[0].max_abs_diff, 0.0, "the reference row");
         for row in &rows {
-            assert!(row.ms > 0.0 && row.transform_ms > 0.0 && row.transform_ms.is_finite());
-            assert!(row.max_abs_diff < 1e-3, "{row:?}");
+            let transform = row.transform_ms.unwrap_or(1.0);
+            assert!(row.ms > 0.0 && transform > 0.0 && transform.is_finite());
+            assert_eq!(row.transform_ms.is_none(), row.solve == Fused, "{row:?}");
+            assert!(
+                row.max_abs_diff < 1e-3 && row.max_rel_diff < 1e-4,
+                "{row:?}"
+            );
         }
         assert!(rows[1..].iter().any(|row| row.max_abs_diff > 0.0));
 
