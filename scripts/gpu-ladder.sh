@@ -11,8 +11,8 @@
 # bounds a rung's steps from below, STEPS (unset: calibrated to the time) sets them; EPISODES
 # (2000: 50 per task), EVAL_SUITES (spatial object goal long), EVAL_EPISODES (10 per task:
 # 100 a suite), EVAL_TASKS (10 a suite, the first of each),
-# EVAL_MAX_STEPS (400), EVAL_ARGS (more `sgwam-policy eval` flags, e.g. `--shared-layout 3`), PACK_WEIGHTS (1: also pack each rung's last checkpoint), TRAIN_LIMIT_S (a rung's training time, unset: no limit), CAL_STEPS (40), RESERVE_S
-# (time kept for evaluation, 150) and DEVICE (cuda) tune it. Results are packed into
+# EVAL_MAX_STEPS (400), EVAL_ARGS (more `sgwam-policy eval` flags, e.g. `--shared-layout 3`), PACK_WEIGHTS (1: also pack each rung's last checkpoint), TRAIN_LIMIT_S (a rung's training time, unset: what LIMIT_S leaves), CAL_STEPS (40), RESERVE_S
+# (time kept for evaluation, 150), PACK_RESERVE_S (time kept to pack, 30) and DEVICE (cuda) tune it. Results are packed into
 # PACK_TO/PACK_NAME.tar.gz (ladder) after every stage, so a run cut short keeps what it
 # finished. SYNTH_THREADS (16) writes the store and SYNTH_ARGS adds `sgwam-dataset synth`
 # flags (`--perturbation 0.05`, `--geometry-teacher 64`); an existing store is reused whatever
@@ -102,7 +102,16 @@ run_rung() {
   log "$name: $per_step s a step with start-up, $steps steps in ${share}s"
   fi
   # TRAIN_LIMIT_S stops a rung's training after that long; its last checkpoint is evaluated.
-  timeout "${TRAIN_LIMIT_S:-0}" "$bin/sgwam-trainer" train --config "examples/ladder/$rung.yaml" \
+  # Training also stops in time to pack: what LIMIT_S leaves after PACK_RESERVE_S (30), and
+  # after RESERVE_S too where the rung is evaluated here.
+  local keep=${PACK_RESERVE_S:-30}
+  [ "${NO_EVAL:-0}" = 1 ] || keep=$((keep + ${RESERVE_S:-150}))
+  local train_limit=$((limit - $(elapsed) - keep))
+  [ "$train_limit" -gt 0 ] || { log "$name: no time left to train"; pack; return 0; }
+  if [ -n "${TRAIN_LIMIT_S:-}" ] && [ "$TRAIN_LIMIT_S" -lt "$train_limit" ]; then
+    train_limit=$TRAIN_LIMIT_S
+  fi
+  timeout "$train_limit" "$bin/sgwam-trainer" train --config "examples/ladder/$rung.yaml" \
     --out "$run" --steps "$steps" "${resume[@]}" "${sets[@]}" --device "$device" >>"$run.txt" 2>&1 \
     || log "$name training stopped (exit $?)"
   checkpoint=$(last_checkpoint "$run")

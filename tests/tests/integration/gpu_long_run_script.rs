@@ -118,8 +118,13 @@ impl Ladder {
     /// Runs the script at toy scale on the CPU (4 episodes, batch 4, one evaluation episode
     /// of 5 steps a suite) with `envs` on top; asserts it succeeds.
     fn run(&self, envs: &[(&str, &str)]) {
+        self.run_within(600, envs);
+    }
+
+    /// [`Self::run`] with the script's time limit `limit_s`.
+    fn run_within(&self, limit_s: u64, envs: &[(&str, &str)]) {
         let status = Command::new(self.root.join("scripts/gpu-ladder.sh"))
-            .args([self.bin.to_str().unwrap(), "600"])
+            .args([self.bin.to_str().unwrap(), &limit_s.to_string()])
             .current_dir(&self.scratch)
             .envs([
                 ("DEVICE", "cpu"),
@@ -299,5 +304,43 @@ fn the_ladder_script_resumes_a_rung_in_a_later_call() {
         .unwrap();
     let eval: serde_json::Value = serde_json::from_str(&eval).unwrap();
     assert_eq!(eval["step"], 4);
+    let _ = std::fs::remove_dir_all(scratch);
+}
+
+/// A rung with more steps than the call has time for stops training while the call can still
+/// pack it: the script ends inside its limit with the last checkpoint's weights packed.
+#[test]
+fn the_ladder_script_stops_training_in_time_to_pack_the_weights() {
+    let ladder = Ladder::new("sgwam-ladder-limit");
+    let (scratch, pack_to) = (&ladder.scratch, &ladder.pack_to);
+    let limit_s = 60;
+    let started = std::time::Instant::now();
+    ladder.run_within(
+        limit_s,
+        &[
+            ("RUNGS", "state_mlp:10000000"),
+            ("NO_EVAL", "1"),
+            ("PACK_WEIGHTS", "1"),
+            ("PACK_RESERVE_S", "20"),
+            (
+                "SETS",
+                "optim.warmup_steps=1 train.batch_size=4 train.checkpoint_every=20",
+            ),
+        ],
+    );
+    let took = started.elapsed().as_secs();
+    assert!(took < limit_s, "the script took {took} s of its {limit_s}");
+    let log = std::fs::read_to_string(scratch.join("runs/ladder/log.txt")).unwrap();
+    assert!(log.contains("training stopped"), "{log}");
+    let parts: Vec<_> = std::fs::read_dir(pack_to)
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .filter(|path| {
+            path.to_str()
+                .unwrap()
+                .contains("weights-state_mlp.tar.gz.part-")
+        })
+        .collect();
+    assert!(!parts.is_empty(), "the weights are packed: {log}");
     let _ = std::fs::remove_dir_all(scratch);
 }
