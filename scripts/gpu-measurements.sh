@@ -133,7 +133,8 @@ if [[ $stages == *,bench,* ]]; then
     pack bench
   }
   log "bench: ours"
-  # BENCH_ARGS: more `sgwam-trainer bench` flags (`--set train.pad_tokens_to_multiple=64`).
+  # BENCH_ARGS: more `sgwam-trainer bench` flags (`--set train.pad_tokens_to_multiple=64`,
+  # `--capture-model-step`).
   bench_ours "$bin" ours
   # BASELINE_BIN: the same bench from another build's binaries (an A/B of one change on
   # one card), into ours_baseline.*.

@@ -22,7 +22,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use clap::Args;
 use serde_json::json;
-use tch::Device;
+use tch::{Device, Tensor};
 
 use sgwam_trainer::aten_ext::{CudaMemoryStats, cuda_memory_stats};
 use sgwam_trainer::collective::{NcclCollective, NcclConfig, NcclUniqueId};
@@ -79,6 +79,11 @@ pub struct BenchArgs {
     /// Also write the JSON lines here.
     #[arg(long)]
     json_out: Option<PathBuf>,
+    /// After each configuration, also capture the model's half of a step (the EMA pass, the
+    /// online pass and its backward) in a CUDA graph and time its replay against the eager
+    /// pass, comparing their losses and gradient norms (`model_step_graph` in the line).
+    #[arg(long)]
+    capture_model_step: bool,
 }
 
 fn full_size_config() -> TrainConfig {
@@ -242,8 +247,29 @@ fn measure(
         "allocator": allocator,
         "losses": losses,
     });
+    let mut line = line;
+    if args.capture_model_step {
+        // Last, and contained: a capture that fails half-way leaves the device unusable,
+        // and the figures above are already taken.
+        let captured = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            model_step_graph(&mut trainer, device, args.steps)
+        }));
+        line["model_step_graph"] = match captured {
+            Ok(Ok(result)) => json!(result),
+            Ok(Err(error)) => json!({"error": format!("{error:#}")}),
+            Err(panic) => json!({"error": format!("panicked: {}", panic_message(&panic))}),
+        };
+    }
     print_table(&line);
     Ok(line)
+}
+
+fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> String {
+    panic
+        .downcast_ref::<String>()
+        .cloned()
+        .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_owned()))
+        .unwrap_or_default()
 }
 
 /// The host syncs of each phase over two more steps, on a CUDA device (None elsewhere, or
@@ -470,6 +496,103 @@ fn ema_forward_graph(
     })))
 }
 
+/// The model's half of a training step (zeroed gradients, the EMA target pass, the online
+/// pass and its backward; no clipping or optimizer) eager against replayed from a CUDA graph
+/// captured once: whether that work can be captured, what its replay saves of the host's
+/// launch cost, and whether the replay computes the eager pass's loss and gradient norm
+/// (each run after the same seed, so with the same flow-matching draws; the eager pass is
+/// also repeated after it, which must give the same loss for the comparison to mean
+/// anything). Off CUDA only the eager figures; None for a baseline.
+fn model_step_graph(
+    trainer: &mut Trainer,
+    device: Device,
+    repeats: u64,
+) -> anyhow::Result<Option<serde_json::Value>> {
+    use sgwam_trainer::cuda_graph::CudaGraph;
+    use sgwam_trainer::qwen3_5::checkpointing::Recompute;
+    use sgwam_trainer::train::model::{ModelBatch, Policy};
+
+    let ModelBatch::SgWam(batch) = trainer.next_batch()? else {
+        return Ok(None);
+    };
+    let mode = trainer.config.train.activation_checkpointing;
+    let seed = trainer.config.train.seed;
+    let Trainer {
+        policy, optimizer, ..
+    } = trainer;
+    let Policy::SgWam(policy) = &*policy else {
+        return Ok(None);
+    };
+    // The flat buffers the passes accumulate into (the warm-up steps made them), read after each.
+    let grads = optimizer.gradients()?;
+    let mut pass = || -> anyhow::Result<Tensor> {
+        optimizer.zero_grad();
+        let targets = tch::no_grad(|| policy.ema_targets(&batch))?;
+        let mut recompute = Recompute::new();
+        let losses =
+            policy.losses_checkpointed(&batch, targets.as_ref(), mode, Some(&mut recompute))?;
+        recompute.backward(&losses.total);
+        Ok(losses.total.detach())
+    };
+    let squared_norm = |grads: &[Tensor]| -> f64 {
+        grads
+            .iter()
+            .map(|g| g.to_kind(tch::Kind::Float).square().sum(tch::Kind::Double))
+            .fold(Tensor::from(0.0f64).to_device(device), |a, b| a + b)
+            .double_value(&[])
+    };
+    tch::manual_seed(seed);
+    let eager_loss = pass()?.double_value(&[]);
+    let eager_norm = squared_norm(&grads).sqrt();
+    tch::manual_seed(seed);
+    let eager_repeat_loss = pass()?.double_value(&[]);
+    let eager = json!({
+        "eager_loss": eager_loss,
+        "eager_repeat_loss": eager_repeat_loss,
+        "eager_grad_norm": eager_norm,
+    });
+    if !device.is_cuda() {
+        return Ok(Some(eager));
+    }
+    let with_error = |error: String| {
+        let mut line = eager.clone();
+        line["error"] = json!(error);
+        line
+    };
+    let time = |run: &mut dyn FnMut() -> anyhow::Result<()>| -> anyhow::Result<f64> {
+        run()?;
+        synchronize(device);
+        let started = Instant::now();
+        for _ in 0..repeats.max(1) {
+            run()?;
+        }
+        synchronize(device);
+        Ok(started.elapsed().as_secs_f64() / repeats.max(1) as f64)
+    };
+    let eager_s = time(&mut || pass().map(|_| ()))?;
+    let (graph, replayed_loss) = match CudaGraph::capture(device, &mut pass) {
+        Ok((graph, Ok(loss))) => (graph, loss),
+        Ok((_, Err(error))) => return Ok(Some(with_error(format!("{error:#}")))),
+        Err(error) => return Ok(Some(with_error(error.to_string()))),
+    };
+    let replay_s = time(&mut || graph.replay().map_err(Into::into))?;
+    tch::manual_seed(seed);
+    graph.replay()?;
+    let replay_loss = replayed_loss.double_value(&[]);
+    let replay_norm = squared_norm(&grads).sqrt();
+    let mut line = eager;
+    for (key, value) in [
+        ("eager_s", eager_s),
+        ("replay_s", replay_s),
+        ("speedup", eager_s / replay_s),
+        ("replay_loss", replay_loss),
+        ("replay_grad_norm", replay_norm),
+    ] {
+        line[key] = json!(value);
+    }
+    Ok(Some(line))
+}
+
 fn print_table(line: &serde_json::Value) {
     eprintln!(
         "batch {} (checkpointing {}): {:.2} samples/s end to end ({:.1} ms/step); model step {:.1} ms, {:.1} TFLOP/s, MFU {:.1}% ({:.1}% of the measured matmul rate); memory {:.1} GiB used, peak allocated {:.1} GiB, peak reserved {:.1} GiB",
@@ -511,6 +634,21 @@ fn print_table(line: &serde_json::Value) {
         eprintln!(
             "  one step runs {} ATen operators, {} CUDA kernel launches, {} GPU kernels, {} GPU copies",
             work["aten_ops"], work["cuda_launches"], work["gpu_kernels"], work["gpu_copies"],
+        );
+    }
+    let step_graph = &line["model_step_graph"];
+    if !step_graph.is_null() {
+        let figure = |key: &str| step_graph[key].as_f64().unwrap_or(f64::NAN);
+        eprintln!(
+            "  model's half of a step: eager {:.1} ms, CUDA graph replay {:.1} ms ({:.2}x); loss {:.6} / {:.6}, gradient norm {:.6} / {:.6} {}",
+            1e3 * figure("eager_s"),
+            1e3 * figure("replay_s"),
+            figure("speedup"),
+            figure("eager_loss"),
+            figure("replay_loss"),
+            figure("eager_grad_norm"),
+            figure("replay_grad_norm"),
+            step_graph["error"].as_str().unwrap_or(""),
         );
     }
     let graph = &line["ema_forward_graph"];

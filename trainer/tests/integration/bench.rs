@@ -35,6 +35,7 @@ fn the_bench_reports_phases_and_what_a_step_runs() {
             "1",
             "--largest-batch-up-to",
             "4",
+            "--capture-model-step",
             "--config",
         ])
         .arg(&config_path)
@@ -72,6 +73,21 @@ fn the_bench_reports_phases_and_what_a_step_runs() {
     assert!(work["aten_ops"].as_i64().unwrap() > 1000, "{work}");
     assert_eq!(work["gpu_kernels"], 0, "{work}");
     assert!(stderr.contains("ATen operators"), "{stderr}");
+    // The model-step capture is CUDA's; on the CPU its eager half, which must repeat itself
+    // exactly after the same seed for the replay's comparison to hold.
+    let captured = &line["model_step_graph"];
+    let loss = captured["eager_loss"].as_f64().unwrap();
+    assert!(loss.is_finite() && loss > 0.0, "{captured}");
+    assert_eq!(
+        captured["eager_repeat_loss"].as_f64(),
+        Some(loss),
+        "{captured}"
+    );
+    assert!(
+        captured["eager_grad_norm"].as_f64().unwrap() > 0.0,
+        "{captured}"
+    );
+    assert!(captured["replay_s"].is_null(), "{captured}");
     // The batch search: 2, then 4, the bound; both run on the CPU.
     let search = &lines[1];
     assert_eq!(search["bench"], "largest_batch", "{search}");
