@@ -18,7 +18,8 @@
 // memory, one block a head) and `grads` (G_q, G_k, the row and column sums). They are
 // compiled at run time by NVRTC for the device's architecture, the first time each device
 // uses them. On the CPU the same two steps are written with ATen operators, which is what
-// the tests compare with the composed form.
+// the tests compare with the composed form; a GPU where the kernels cannot be compiled runs
+// those too, with a warning.
 //
 // Tensors cross as `at::Tensor*`, errors as a message in `err` with a nonzero return, as in
 // aten_ext.cpp.
@@ -40,6 +41,7 @@
 
 #include <map>
 #include <mutex>
+#include <set>
 #include <string>
 #endif
 
@@ -48,8 +50,9 @@ namespace {
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
-// P, K_Γ and T from the products, the cumulative decay and β, on the CPU.
-std::tuple<at::Tensor, at::Tensor, at::Tensor> build_cpu(const at::Tensor& skk,
+// P, K_Γ and T from the products, the cumulative decay and β, in ATen operators (the CPU's
+// form, and a GPU's where the kernels cannot be compiled).
+std::tuple<at::Tensor, at::Tensor, at::Tensor> build_aten(const at::Tensor& skk,
                                                          const at::Tensor& sqk,
                                                          const at::Tensor& cum,
                                                          const at::Tensor& beta) {
@@ -67,8 +70,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> build_cpu(const at::Tensor& skk,
   return {p, kg, t};
 }
 
-// G_q, G_k, rowsum(dA ⊙ K_Γ) and dc from the two raw products dO Uᵀ and d(βv) Uᵀ, on the CPU.
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> grads_cpu(
+// G_q, G_k, rowsum(dA ⊙ K_Γ) and dc from the two raw products dO Uᵀ and d(βv) Uᵀ, in ATen
+// operators.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> grads_aten(
     const at::Tensor& dp_raw, const at::Tensor& da_raw, const at::Tensor& p,
     const at::Tensor& kg, const at::Tensor& cum, const at::Tensor& beta) {
   const auto size = cum.size(-1);
@@ -266,6 +270,8 @@ void check(CUresult status, const char* what) {
 struct Kernels {
   CUfunction build;
   CUfunction grads;
+  // The most dynamic shared memory a block of `build` may take on this device.
+  size_t shared_limit;
 };
 
 // The kernels of `device`, compiled for its architecture on first use. The primary context
@@ -319,10 +325,37 @@ const Kernels& kernels(c10::DeviceIndex device) {
         "shared memory limit");
   check(a.func_set_attribute(k.build, CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, optin),
         "shared memory opt-in");
+  k.shared_limit = static_cast<size_t>(optin);
   return compiled.emplace(device, k).first->second;
 }
 
+// The kernels of `device`, or null where they cannot be compiled or loaded there (no NVRTC,
+// an old driver): the ATen forms run instead, and the reason is warned about once.
+const Kernels* kernels_or_null(c10::DeviceIndex device) {
+  static std::mutex mutex;
+  static std::set<c10::DeviceIndex> failed;
+  {
+    std::lock_guard<std::mutex> lock(mutex);
+    if (failed.count(device) != 0) return nullptr;
+  }
+  try {
+    return &kernels(device);
+  } catch (const std::exception& e) {
+    std::lock_guard<std::mutex> lock(mutex);
+    failed.insert(device);
+    TORCH_WARN("the one-chunk delta rule runs its ATen form on CUDA device ", int(device), ": ",
+               e.what());
+    return nullptr;
+  }
+}
+
 constexpr unsigned kThreads = 256;
+
+// Shared memory a block of `build` takes for `size` tokens: T's packed strictly lower
+// triangle and a row of A.
+size_t build_shared_bytes(int64_t size) {
+  return sizeof(float) * (size_t(size) * (size - 1) / 2 + size);
+}
 
 void launch(CUfunction function, const at::Tensor& like, size_t shared, void** args) {
   const auto stream = c10::cuda::getCurrentCUDAStream(like.device().index()).stream();
@@ -332,28 +365,26 @@ void launch(CUfunction function, const at::Tensor& like, size_t shared, void** a
         "cuLaunchKernel");
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> build_cuda(const at::Tensor& skk,
+std::tuple<at::Tensor, at::Tensor, at::Tensor> build_cuda(const Kernels& k, const at::Tensor& skk,
                                                           const at::Tensor& sqk,
                                                           const at::Tensor& cum,
                                                           const at::Tensor& beta) {
-  c10::DeviceGuard guard(skk.device());
-  const Kernels& k = kernels(skk.device().index());
   auto p = at::empty_like(skk), kg = at::empty_like(skk), t = at::empty_like(skk);
   int size = static_cast<int>(cum.size(-1));
   const float *skk_p = skk.data_ptr<float>(), *sqk_p = sqk.data_ptr<float>(),
               *cum_p = cum.data_ptr<float>(), *beta_p = beta.data_ptr<float>();
   float *p_p = p.data_ptr<float>(), *kg_p = kg.data_ptr<float>(), *t_p = t.data_ptr<float>();
   void* args[] = {&skk_p, &sqk_p, &cum_p, &beta_p, &p_p, &kg_p, &t_p, &size};
-  const size_t shared = sizeof(float) * (size_t(size) * (size - 1) / 2 + size);
+  const size_t shared = build_shared_bytes(size);
+  TORCH_CHECK(shared <= k.shared_limit, "the one-chunk delta rule of ", size, " tokens needs ",
+              shared, " bytes of shared memory a block; this device allows ", k.shared_limit);
   launch(k.build, skk, shared, args);
   return {p, kg, t};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> grads_cuda(
-    const at::Tensor& dp_raw, const at::Tensor& da_raw, const at::Tensor& p,
+    const Kernels& k, const at::Tensor& dp_raw, const at::Tensor& da_raw, const at::Tensor& p,
     const at::Tensor& kg, const at::Tensor& cum, const at::Tensor& beta) {
-  c10::DeviceGuard guard(p.device());
-  const Kernels& k = kernels(p.device().index());
   auto gq = at::empty_like(p), gk = at::empty_like(p);
   auto dbeta = at::empty_like(cum), dc = at::empty_like(cum);
   int size = static_cast<int>(cum.size(-1));
@@ -374,18 +405,31 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> build(const at::Tensor& skk, cons
                                                      const at::Tensor& cum,
                                                      const at::Tensor& beta) {
 #ifdef SGWAM_CUDA
-  if (skk.is_cuda()) return build_cuda(skk, sqk, cum, beta);
+  if (skk.is_cuda()) {
+    c10::DeviceGuard guard(skk.device());
+    const Kernels* k = kernels_or_null(skk.device().index());
+    // `build` keeps T in shared memory: past what a block of this device holds (130 KB at
+    // 256 tokens), the ATen form runs.
+    if (k != nullptr && build_shared_bytes(cum.size(-1)) <= k->shared_limit) {
+      return build_cuda(*k, skk, sqk, cum, beta);
+    }
+  }
 #endif
-  return build_cpu(skk, sqk, cum, beta);
+  return build_aten(skk, sqk, cum, beta);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> grads(
     const at::Tensor& dp_raw, const at::Tensor& da_raw, const at::Tensor& p,
     const at::Tensor& kg, const at::Tensor& cum, const at::Tensor& beta) {
 #ifdef SGWAM_CUDA
-  if (p.is_cuda()) return grads_cuda(dp_raw, da_raw, p, kg, cum, beta);
+  if (p.is_cuda()) {
+    c10::DeviceGuard guard(p.device());
+    if (const Kernels* k = kernels_or_null(p.device().index())) {
+      return grads_cuda(*k, dp_raw, da_raw, p, kg, cum, beta);
+    }
+  }
 #endif
-  return grads_cpu(dp_raw, da_raw, p, kg, cum, beta);
+  return grads_aten(dp_raw, da_raw, p, kg, cum, beta);
 }
 
 struct SingleChunkDeltaRule : torch::autograd::Function<SingleChunkDeltaRule> {

@@ -148,6 +148,18 @@ impl Ladder {
     }
 }
 
+/// The parts of `rung`'s packed weights in `pack_to`, in order.
+fn weight_parts(pack_to: &Path, rung: &str) -> Vec<std::path::PathBuf> {
+    let prefix = format!("weights-{rung}.tar.gz.part-");
+    let mut parts: Vec<_> = std::fs::read_dir(pack_to)
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .filter(|path| path.to_str().unwrap().contains(&prefix))
+        .collect();
+    parts.sort();
+    parts
+}
+
 #[test]
 fn the_ladder_script_writes_the_store_trains_rungs_side_by_side_evaluates_every_suite_and_packs() {
     let ladder = Ladder::new("sgwam-ladder");
@@ -251,16 +263,7 @@ fn the_ladder_script_resumes_a_rung_in_a_later_call() {
         !scratch.join("runs/ladder/state_mlp-eval-spatial").exists(),
         "NO_EVAL skips evaluation"
     );
-    let mut parts: Vec<_> = std::fs::read_dir(pack_to)
-        .unwrap()
-        .map(|entry| entry.unwrap().path())
-        .filter(|path| {
-            path.to_str()
-                .unwrap()
-                .contains("weights-state_mlp.tar.gz.part-")
-        })
-        .collect();
-    parts.sort();
+    let parts = weight_parts(pack_to, "state_mlp");
     assert!(!parts.is_empty(), "the checkpoint is packed in parts");
     let joined = parts
         .iter()
@@ -332,15 +335,7 @@ fn the_ladder_script_stops_training_in_time_to_pack_the_weights() {
     assert!(took < limit_s, "the script took {took} s of its {limit_s}");
     let log = std::fs::read_to_string(scratch.join("runs/ladder/log.txt")).unwrap();
     assert!(log.contains("training stopped"), "{log}");
-    let parts: Vec<_> = std::fs::read_dir(pack_to)
-        .unwrap()
-        .map(|entry| entry.unwrap().path())
-        .filter(|path| {
-            path.to_str()
-                .unwrap()
-                .contains("weights-state_mlp.tar.gz.part-")
-        })
-        .collect();
+    let parts = weight_parts(pack_to, "state_mlp");
     assert!(!parts.is_empty(), "the weights are packed: {log}");
     let _ = std::fs::remove_dir_all(scratch);
 }

@@ -439,6 +439,22 @@ fn count_step_work(trainer: &mut Trainer, device: Device) -> anyhow::Result<Opti
     }
 }
 
+/// Mean seconds of `run` over `repeats` runs after one untimed, synchronising around them.
+fn mean_seconds(
+    device: Device,
+    repeats: u64,
+    run: &mut dyn FnMut() -> anyhow::Result<()>,
+) -> anyhow::Result<f64> {
+    run()?;
+    synchronize(device);
+    let started = Instant::now();
+    for _ in 0..repeats.max(1) {
+        run()?;
+    }
+    synchronize(device);
+    Ok(started.elapsed().as_secs_f64() / repeats.max(1) as f64)
+}
+
 /// The EMA target pass (no gradient) of one batch, eager against replayed from a CUDA graph
 /// captured once: how much of that pass is the host's launch cost, and whether the replay
 /// computes what the eager pass does. None off CUDA, for a baseline, or without the world
@@ -464,17 +480,9 @@ fn ema_forward_graph(
     let Some(eager) = pass()? else {
         return Ok(None);
     };
-    let time = |run: &dyn Fn() -> anyhow::Result<()>| -> anyhow::Result<f64> {
-        run()?;
-        synchronize(device);
-        let started = Instant::now();
-        for _ in 0..repeats.max(1) {
-            run()?;
-        }
-        synchronize(device);
-        Ok(started.elapsed().as_secs_f64() / repeats.max(1) as f64)
-    };
-    let eager_s = time(&|| pass().map(|_| ()).map_err(Into::into))?;
+    let eager_s = mean_seconds(device, repeats, &mut || {
+        pass().map(|_| ()).map_err(Into::into)
+    })?;
     let captured = CudaGraph::capture(device, pass);
     let (graph, replayed) = match captured {
         Ok((graph, Ok(Some(replayed)))) => (graph, replayed),
@@ -482,7 +490,7 @@ fn ema_forward_graph(
         Ok((_, Err(error))) => return Ok(Some(json!({"error": error.to_string()}))),
         Err(error) => return Ok(Some(json!({"error": error.to_string()}))),
     };
-    let replay_s = time(&|| graph.replay().map_err(Into::into))?;
+    let replay_s = mean_seconds(device, repeats, &mut || graph.replay().map_err(Into::into))?;
     let max_abs_diff = (&replayed - &eager)
         .abs()
         .max()
@@ -559,23 +567,13 @@ fn model_step_graph(
         line["error"] = json!(error);
         line
     };
-    let time = |run: &mut dyn FnMut() -> anyhow::Result<()>| -> anyhow::Result<f64> {
-        run()?;
-        synchronize(device);
-        let started = Instant::now();
-        for _ in 0..repeats.max(1) {
-            run()?;
-        }
-        synchronize(device);
-        Ok(started.elapsed().as_secs_f64() / repeats.max(1) as f64)
-    };
-    let eager_s = time(&mut || pass().map(|_| ()))?;
+    let eager_s = mean_seconds(device, repeats, &mut || pass().map(|_| ()))?;
     let (graph, replayed_loss) = match CudaGraph::capture(device, &mut pass) {
         Ok((graph, Ok(loss))) => (graph, loss),
         Ok((_, Err(error))) => return Ok(Some(with_error(format!("{error:#}")))),
         Err(error) => return Ok(Some(with_error(error.to_string()))),
     };
-    let replay_s = time(&mut || graph.replay().map_err(Into::into))?;
+    let replay_s = mean_seconds(device, repeats, &mut || graph.replay().map_err(Into::into))?;
     tch::manual_seed(seed);
     graph.replay()?;
     let replay_loss = replayed_loss.double_value(&[]);

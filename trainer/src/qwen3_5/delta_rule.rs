@@ -309,6 +309,17 @@ mod tests {
         [query, key, value, g, beta]
     }
 
+    fn as_inputs(tensors: &[Tensor; 5]) -> DeltaRuleInputs<'_> {
+        let [query, key, value, g, beta] = tensors;
+        DeltaRuleInputs {
+            query,
+            key,
+            value,
+            g,
+            beta,
+        }
+    }
+
     fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
         (a - b).abs().max().double_value(&[])
     }
@@ -356,14 +367,8 @@ mod tests {
             (200, 256),
             (256, 256),
         ] {
-            let [query, key, value, g, beta] = random_inputs(seq_len, seq_len);
-            let inputs = DeltaRuleInputs {
-                query: &query,
-                key: &key,
-                value: &value,
-                g: &g,
-                beta: &beta,
-            };
+            let tensors = random_inputs(seq_len, seq_len);
+            let inputs = as_inputs(&tensors);
             let recurrent = recurrent_gated_delta_rule(&inputs);
             for solve in [
                 TriangularSolve::Substitution,
@@ -449,14 +454,8 @@ mod tests {
     #[test]
     fn the_fused_chunk_matches_the_recurrence_at_its_edges() {
         for seq_len in [1, 63, 64, 100] {
-            let [query, key, value, g, beta] = random_inputs(seq_len, 11);
-            let inputs = DeltaRuleInputs {
-                query: &query,
-                key: &key,
-                value: &value,
-                g: &g,
-                beta: &beta,
-            };
+            let tensors = random_inputs(seq_len, 11);
+            let inputs = as_inputs(&tensors);
             let chunk = single_chunk_size(seq_len).unwrap();
             let fused = chunked_gated_delta_rule(&inputs, chunk, TriangularSolve::Fused);
             let recurrent = recurrent_gated_delta_rule(&inputs);
