@@ -74,11 +74,21 @@ extern "C" {
 
 // AdamW over `n` parameters of one dtype and device, in place: torch's `_fused_adamw_`.
 // `steps` are float32 scalars on the parameters' device, already incremented for this step.
+// With `lr_tensor` and `found_inf` (one-element tensors, else null) the rate is read on the
+// device and the update skips itself where `found_inf` is 1, so the host need not decide.
 int sgwam_fused_adamw(at::Tensor* const* params, at::Tensor* const* grads,
                       at::Tensor* const* exp_avgs, at::Tensor* const* exp_avg_sqs,
                       at::Tensor* const* steps, size_t n, double lr, double beta1, double beta2,
-                      double weight_decay, double eps, char* err, size_t err_len) {
+                      double weight_decay, double eps, const at::Tensor* lr_tensor,
+                      const at::Tensor* found_inf, char* err, size_t err_len) {
   try {
+    if (lr_tensor != nullptr && found_inf != nullptr) {
+      at::_fused_adamw_(to_list(params, n), to_list(grads, n), to_list(exp_avgs, n),
+                        to_list(exp_avg_sqs, n), /*max_exp_avg_sqs=*/{}, to_list(steps, n),
+                        *lr_tensor, beta1, beta2, weight_decay, eps, /*amsgrad=*/false,
+                        /*maximize=*/false, /*grad_scale=*/std::nullopt, *found_inf);
+      return 0;
+    }
     at::_fused_adamw_(to_list(params, n), to_list(grads, n), to_list(exp_avgs, n),
                       to_list(exp_avg_sqs, n), /*max_exp_avg_sqs=*/{}, to_list(steps, n), lr,
                       beta1, beta2, weight_decay, eps, /*amsgrad=*/false, /*maximize=*/false);
@@ -93,6 +103,29 @@ int sgwam_foreach_add_scalar(at::Tensor* const* self, size_t n, double scalar, c
                              size_t err_len) {
   try {
     at::_foreach_add_(to_list(self, n), at::Scalar(scalar));
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+// self[i] += other (a one-element tensor, read on the device).
+int sgwam_foreach_add_tensor(at::Tensor* const* self, size_t n, const at::Tensor* other,
+                             char* err, size_t err_len) {
+  try {
+    at::_foreach_add_(to_list(self, n), *other);
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+// self[i] = lerp(self[i], ends[i], weight), the weight a one-element tensor read on the device.
+int sgwam_foreach_lerp_tensor(at::Tensor* const* self, at::Tensor* const* ends, size_t n,
+                              const at::Tensor* weight, char* err, size_t err_len) {
+  try {
+    const std::vector<at::Tensor> weights(n, *weight);
+    at::_foreach_lerp_(to_list(self, n), to_list(ends, n), weights);
     return 0;
   } catch (const std::exception& e) {
     return report(e, err, err_len);

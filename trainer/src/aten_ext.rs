@@ -36,6 +36,23 @@ unsafe extern "C" {
         beta2: f64,
         weight_decay: f64,
         eps: f64,
+        lr_tensor: *const C_tensor,
+        found_inf: *const C_tensor,
+        err: *mut c_char,
+        err_len: usize,
+    ) -> c_int;
+    fn sgwam_foreach_add_tensor(
+        tensors: *const *const C_tensor,
+        n: usize,
+        other: *const C_tensor,
+        err: *mut c_char,
+        err_len: usize,
+    ) -> c_int;
+    fn sgwam_foreach_lerp_tensor(
+        tensors: *const *const C_tensor,
+        ends: *const *const C_tensor,
+        n: usize,
+        weight: *const C_tensor,
         err: *mut c_char,
         err_len: usize,
     ) -> c_int;
@@ -124,8 +141,20 @@ pub struct FusedAdamW {
     pub eps: f64,
 }
 
+/// Where a fused AdamW update reads its rate and whether it counts, without the host.
+#[derive(Debug, Clone, Copy)]
+pub struct DeviceGate<'a> {
+    /// The learning rate, a one-element float32 tensor on the parameters' device.
+    pub lr: &'a Tensor,
+    /// 1 where the step is to be skipped (a non-finite loss or gradient), else 0: float32,
+    /// one element, on that device.
+    pub found_inf: &'a Tensor,
+}
+
 /// AdamW in place over parameters of one dtype and device (`torch._fused_adamw_`, decoupled
 /// weight decay). `steps` are float32 scalars on that device, already counting this step.
+/// With `gate` the rate is `gate.lr` (`hyper.lr` is then unused) and the kernel leaves
+/// everything as it was where `gate.found_inf` is 1.
 pub fn fused_adamw_(
     params: &[&Tensor],
     grads: &[&Tensor],
@@ -133,6 +162,7 @@ pub fn fused_adamw_(
     exp_avg_sqs: &[&Tensor],
     steps: &[&Tensor],
     hyper: FusedAdamW,
+    gate: Option<DeviceGate>,
 ) -> Result<(), AtenError> {
     let n = same_len(
         "fused_adamw",
@@ -162,6 +192,8 @@ pub fn fused_adamw_(
             hyper.beta2,
             hyper.weight_decay,
             hyper.eps,
+            gate.map_or(std::ptr::null(), |g| g.lr.as_ptr()),
+            gate.map_or(std::ptr::null(), |g| g.found_inf.as_ptr()),
             err,
             len,
         )
@@ -176,6 +208,34 @@ pub fn foreach_add_scalar_(tensors: &[&Tensor], scalar: f64) -> Result<(), AtenE
     let t = ptrs(tensors);
     checked("foreach_add", |err, len| unsafe {
         sgwam_foreach_add_scalar(t.as_ptr(), t.len(), scalar, err, len)
+    })
+}
+
+/// `tensors[i] += other`, where `other` is a one-element tensor read on the device.
+pub fn foreach_add_tensor_(tensors: &[&Tensor], other: &Tensor) -> Result<(), AtenError> {
+    if tensors.is_empty() {
+        return Ok(());
+    }
+    let t = ptrs(tensors);
+    checked("foreach_add", |err, len| unsafe {
+        sgwam_foreach_add_tensor(t.as_ptr(), t.len(), other.as_ptr(), err, len)
+    })
+}
+
+/// `tensors[i] = lerp(tensors[i], ends[i], weight)`, where `weight` is a one-element tensor
+/// read on the device.
+pub fn foreach_lerp_tensor_(
+    tensors: &[&Tensor],
+    ends: &[&Tensor],
+    weight: &Tensor,
+) -> Result<(), AtenError> {
+    let n = same_len("foreach_lerp", tensors.len(), &[ends])?;
+    if n == 0 {
+        return Ok(());
+    }
+    let (t, e) = (ptrs(tensors), ptrs(ends));
+    checked("foreach_lerp", |err, len| unsafe {
+        sgwam_foreach_lerp_tensor(t.as_ptr(), e.as_ptr(), n, weight.as_ptr(), err, len)
     })
 }
 

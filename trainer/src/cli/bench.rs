@@ -81,7 +81,8 @@ pub struct BenchArgs {
     json_out: Option<PathBuf>,
     /// After each configuration, also capture the model's half of a step (the EMA pass, the
     /// online pass and its backward) in a CUDA graph and time its replay against the eager
-    /// pass, comparing their losses and gradient norms (`model_step_graph` in the line).
+    /// pass, comparing their losses and gradient norms, then the whole step with the skip
+    /// decided on the device (`model_step_graph` in the line).
     #[arg(long)]
     capture_model_step: bool,
 }
@@ -506,18 +507,20 @@ fn ema_forward_graph(
 
 /// The model's half of a training step (zeroed gradients, the EMA target pass, the online
 /// pass and its backward; no clipping or optimizer) eager against replayed from a CUDA graph
-/// captured once: whether that work can be captured, what its replay saves of the host's
-/// launch cost, and whether the replay computes the eager pass's loss and gradient norm
+/// captured once, then the whole step with the skip decided on the device (gated AdamW and
+/// EMA) the same way: whether that work can be captured, what its replay saves of the host's
+/// launch cost, and whether the half's replay computes the eager pass's loss and gradient norm
 /// (each run after the same seed, so with the same flow-matching draws; the eager pass is
 /// also repeated after it, which must give the same loss for the comparison to mean
-/// anything). Off CUDA only the eager figures; None for a baseline.
+/// anything). Off CUDA only the eager figures, and one eager gated step where the optimizer
+/// is the fused one; None for a baseline.
 fn model_step_graph(
     trainer: &mut Trainer,
     device: Device,
     repeats: u64,
 ) -> anyhow::Result<Option<serde_json::Value>> {
     use sgwam_trainer::cuda_graph::CudaGraph;
-    use sgwam_trainer::qwen3_5::checkpointing::Recompute;
+    use sgwam_trainer::optim::adamw::AdamWImplementation;
     use sgwam_trainer::train::model::{ModelBatch, Policy};
 
     let ModelBatch::SgWam(batch) = trainer.next_batch()? else {
@@ -525,6 +528,7 @@ fn model_step_graph(
     };
     let mode = trainer.config.train.activation_checkpointing;
     let seed = trainer.config.train.seed;
+    let clip_norm = trainer.config.optim.grad_clip_norm;
     let Trainer {
         policy, optimizer, ..
     } = trainer;
@@ -533,15 +537,7 @@ fn model_step_graph(
     };
     // The flat buffers the passes accumulate into (the warm-up steps made them), read after each.
     let grads = optimizer.gradients()?;
-    let mut pass = || -> anyhow::Result<Tensor> {
-        optimizer.zero_grad();
-        let targets = tch::no_grad(|| policy.ema_targets(&batch))?;
-        let mut recompute = Recompute::new();
-        let losses =
-            policy.losses_checkpointed(&batch, targets.as_ref(), mode, Some(&mut recompute))?;
-        recompute.backward(&losses.total);
-        Ok(losses.total.detach())
-    };
+    let mut pass = || model_half(policy, optimizer, &batch, mode);
     let squared_norm = |grads: &[Tensor]| -> f64 {
         grads
             .iter()
@@ -560,7 +556,16 @@ fn model_step_graph(
         "eager_grad_norm": eager_norm,
     });
     if !device.is_cuda() {
-        return Ok(Some(eager));
+        // The gated step needs the fused AdamW, which a CPU runs only when configured to.
+        let fused = optimizer.config().implementation.resolve(false) == AdamWImplementation::Fused;
+        let mut line = eager;
+        if fused {
+            let found_inf = whole_step(policy, optimizer, &batch, mode, clip_norm)?;
+            let skipped = found_inf.double_value(&[]) > 0.5;
+            optimizer.settle_gated_step(skipped);
+            line["eager_step_skipped"] = json!(skipped);
+        }
+        return Ok(Some(line));
     }
     let with_error = |error: String| {
         let mut line = eager.clone();
@@ -588,7 +593,78 @@ fn model_step_graph(
     ] {
         line[key] = json!(value);
     }
+    drop(graph);
+    // The whole step: the same, then clipping, the skip flag, AdamW and the EMA update, all
+    // decided on the device; eager, it reads the flag back once to settle the optimizer's
+    // counts, as a replayed step would. Timed only: each run trains on.
+    let mut step = || -> anyhow::Result<()> {
+        let found_inf = whole_step(policy, optimizer, &batch, mode, clip_norm)?;
+        optimizer.settle_gated_step(found_inf.double_value(&[]) > 0.5);
+        Ok(())
+    };
+    let eager_step_s = mean_seconds(device, repeats, &mut step)?;
+    let captured = CudaGraph::capture(device, || {
+        whole_step(policy, optimizer, &batch, mode, clip_norm)
+    });
+    optimizer.settle_gated_step(false);
+    match captured {
+        Ok((graph, Ok(found_inf))) => {
+            let replay_step_s = mean_seconds(device, repeats, &mut || {
+                graph.replay()?;
+                let _ = found_inf.double_value(&[]);
+                Ok(())
+            })?;
+            line["eager_step_s"] = json!(eager_step_s);
+            line["replay_step_s"] = json!(replay_step_s);
+            line["step_speedup"] = json!(eager_step_s / replay_step_s);
+        }
+        Ok((_, Err(error))) => line["step_error"] = json!(format!("{error:#}")),
+        Err(error) => line["step_error"] = json!(error.to_string()),
+    }
     Ok(Some(line))
+}
+
+/// Zeroed gradients, the EMA target pass, the online pass and its backward: the total loss.
+fn model_half(
+    policy: &sgwam_trainer::sgwam::policy::SgWamPolicy,
+    optimizer: &mut sgwam_trainer::optim::AdamW,
+    batch: &sgwam_trainer::sgwam::policy::TrainingBatch,
+    mode: ActivationCheckpointing,
+) -> anyhow::Result<Tensor> {
+    use sgwam_trainer::qwen3_5::checkpointing::Recompute;
+
+    optimizer.zero_grad();
+    let targets = tch::no_grad(|| policy.ema_targets(batch))?;
+    let mut recompute = Recompute::new();
+    let losses = policy.losses_checkpointed(batch, targets.as_ref(), mode, Some(&mut recompute))?;
+    recompute.backward(&losses.total);
+    Ok(losses.total.detach())
+}
+
+/// [`model_half`], then clipping, the skip flag (a non-finite loss or gradient norm), AdamW
+/// and the EMA update gated on it: a training step that never reads the device. Returns the
+/// flag (float32, 1 = skipped).
+fn whole_step(
+    policy: &sgwam_trainer::sgwam::policy::SgWamPolicy,
+    optimizer: &mut sgwam_trainer::optim::AdamW,
+    batch: &sgwam_trainer::sgwam::policy::TrainingBatch,
+    mode: ActivationCheckpointing,
+    clip_norm: f64,
+) -> anyhow::Result<Tensor> {
+    use sgwam_trainer::optim::clip_grad_norm_on_device;
+
+    let total = model_half(policy, optimizer, batch, mode)?;
+    let clip = clip_grad_norm_on_device(optimizer.params(), clip_norm)?
+        .context("the step has no gradients")?;
+    let found_inf = total
+        .isfinite()
+        .logical_and(&clip.total.isfinite())
+        .logical_not()
+        .to_kind(tch::Kind::Float)
+        .reshape([] as [i64; 0]);
+    optimizer.step_gated(&found_inf)?;
+    policy.update_ema_gated(&found_inf)?;
+    Ok(found_inf)
 }
 
 fn print_table(line: &serde_json::Value) {
@@ -647,6 +723,13 @@ fn print_table(line: &serde_json::Value) {
             figure("eager_grad_norm"),
             figure("replay_grad_norm"),
             step_graph["error"].as_str().unwrap_or(""),
+        );
+        eprintln!(
+            "  whole step, gated on the device: eager {:.1} ms, CUDA graph replay {:.1} ms ({:.2}x) {}",
+            1e3 * figure("eager_step_s"),
+            1e3 * figure("replay_step_s"),
+            figure("step_speedup"),
+            step_graph["step_error"].as_str().unwrap_or(""),
         );
     }
     let graph = &line["ema_forward_graph"];

@@ -28,7 +28,9 @@ pub use config::{AdamWConfig, AdamWImplementation};
 use flat::{FlatBuffer, FlatSlot};
 
 use super::OptimError;
-use crate::aten_ext::{FusedAdamW, foreach_add_scalar_, foreach_copy_, fused_adamw_};
+use crate::aten_ext::{
+    DeviceGate, FusedAdamW, foreach_add_scalar_, foreach_add_tensor_, foreach_copy_, fused_adamw_,
+};
 
 /// Parameters that share a learning rate and weight decay.
 #[derive(Debug)]
@@ -69,6 +71,9 @@ struct Group {
     lr: f64,
     weight_decay: f64,
     params: Vec<ParamState>,
+    /// `lr` as the float32 scalar on the group's device that a gated step reads
+    /// ([`AdamW::step_gated`]); made on first use, rewritten before each such step.
+    lr_tensor: Option<Tensor>,
 }
 
 /// AdamW over named parameter groups; see the module doc for the update.
@@ -79,6 +84,9 @@ pub struct AdamW {
     step_count: u64,
     /// The fused groups' gradients, in flat buffers from their first step on.
     flat: Vec<FlatBuffer>,
+    /// The parameters (group, index) a gated step updated, until
+    /// [`AdamW::settle_gated_step`] says whether the device skipped it.
+    unsettled: Option<Vec<(usize, usize)>>,
 }
 
 impl AdamW {
@@ -114,6 +122,7 @@ impl AdamW {
                 lr: group.lr,
                 weight_decay,
                 params,
+                lr_tensor: None,
             });
         }
         Ok(Self {
@@ -121,6 +130,7 @@ impl AdamW {
             groups: built,
             step_count: 0,
             flat: Vec::new(),
+            unsettled: None,
         })
     }
 
@@ -191,7 +201,7 @@ impl AdamW {
                 .implementation
                 .resolve(device.is_some_and(|device| device.is_cuda()));
             if implementation == AdamWImplementation::Fused {
-                fused_group_update(&mut group.params, hyper)?;
+                fused_group_update(&mut group.params, hyper, None)?;
                 continue;
             }
             for state in &mut group.params {
@@ -203,6 +213,85 @@ impl AdamW {
         }
         self.step_count += 1;
         self.flatten_new_gradients()
+    }
+
+    /// [`Self::step`] with the decision to skip it left to the device: every group's update
+    /// reads its learning rate from a tensor and leaves parameters, moments and step counts
+    /// as they were where `found_inf` (one float32 element on the parameters' device: 1 for
+    /// a non-finite loss or gradient, else 0) is 1, as torch's fused AdamW does behind a
+    /// gradient scaler. Nothing here reads the device, so a step can be captured in a CUDA
+    /// graph and replayed; the host's counts follow once [`Self::settle_gated_step`] tells
+    /// whether it counted. Every group must run the fused kernel (`optim.implementation`
+    /// `fused`, or `auto` on a GPU).
+    pub fn step_gated(&mut self, found_inf: &Tensor) -> Result<(), OptimError> {
+        if self.unsettled.is_some() {
+            return Err(OptimError::Config {
+                key: "optim".into(),
+                message: "a gated step ran before the one before it was settled".into(),
+            });
+        }
+        let _guard = tch::no_grad_guard();
+        self.reattach_flat_gradients()?;
+        self.cast_flat_gradients()?;
+        let AdamWConfig {
+            beta1, beta2, eps, ..
+        } = self.config;
+        let counts = found_inf.f_neg()?.f_add_scalar(1.0)?;
+        let mut updated = Vec::new();
+        for (index, group) in self.groups.iter_mut().enumerate() {
+            let Some(device) = group.params.first().map(|s| s.param.device()) else {
+                continue;
+            };
+            if self.config.implementation.resolve(device.is_cuda()) != AdamWImplementation::Fused {
+                return Err(OptimError::Config {
+                    key: "optim.implementation".into(),
+                    message: format!(
+                        "a step gated on the device needs the fused kernel; group `{}` runs per parameter",
+                        group.name
+                    ),
+                });
+            }
+            let lr = match &group.lr_tensor {
+                Some(lr) => lr.shallow_clone(),
+                None => {
+                    let lr = Tensor::f_zeros([], (Kind::Float, device))?;
+                    group.lr_tensor = Some(lr.shallow_clone());
+                    lr
+                }
+            };
+            let _ = lr.shallow_clone().f_fill_(group.lr)?;
+            let hyper = Hyper {
+                lr: group.lr,
+                weight_decay: group.weight_decay,
+                beta1,
+                beta2,
+                eps,
+            };
+            let gate = Gate {
+                lr: &lr,
+                found_inf,
+                counts: &counts,
+            };
+            let active = fused_group_update(&mut group.params, hyper, Some(gate))?;
+            updated.extend(active.into_iter().map(|param| (index, param)));
+        }
+        self.step_count += 1;
+        self.unsettled = Some(updated);
+        self.flatten_new_gradients()
+    }
+
+    /// Whether the device skipped the last [`Self::step_gated`] (its `found_inf`, read
+    /// back): a skipped step is taken back from the host's counts, as if it had not run.
+    pub fn settle_gated_step(&mut self, skipped: bool) {
+        let Some(updated) = self.unsettled.take() else {
+            return;
+        };
+        if skipped {
+            self.step_count -= 1;
+            for (group, param) in updated {
+                self.groups[group].params[param].step -= 1;
+            }
+        }
     }
 
     /// Zeroes the gradients in place. tch cannot reset a gradient to undefined, so this is
@@ -318,24 +407,40 @@ impl ParamState {
     }
 }
 
+/// A gated step's device-side inputs (see [`AdamW::step_gated`]).
+#[derive(Clone, Copy)]
+struct Gate<'a> {
+    lr: &'a Tensor,
+    found_inf: &'a Tensor,
+    /// `1 - found_inf`: what each step count moves by.
+    counts: &'a Tensor,
+}
+
 /// One fused AdamW update of every parameter of a group that has a gradient: the parameters
 /// (or their fp32 masters) are partitioned by dtype and device, as the kernel requires, and
 /// the bf16 parameters then take their masters' rounded values in one multi-tensor copy.
-fn fused_group_update(states: &mut [ParamState], h: Hyper) -> Result<(), OptimError> {
-    let mut active: Vec<(&mut ParamState, Tensor)> = states
+/// With `gate` the device reads the rate and decides whether the update counts. Returns the
+/// indices of the parameters updated.
+fn fused_group_update(
+    states: &mut [ParamState],
+    h: Hyper,
+    gate: Option<Gate>,
+) -> Result<Vec<usize>, OptimError> {
+    let mut active: Vec<(usize, &mut ParamState, Tensor)> = states
         .iter_mut()
-        .filter_map(|s| {
+        .enumerate()
+        .filter_map(|(index, s)| {
             // A flattened gradient is always defined, and fp32 where the update needs it.
             if let Some(slot) = &s.flat {
                 let grad = slot.update_grad();
-                return Some((s, grad));
+                return Some((index, s, grad));
             }
             let grad = s.param.grad();
-            grad.defined().then_some((s, grad))
+            grad.defined().then_some((index, s, grad))
         })
         .collect();
     let mut partitions: BTreeMap<String, Vec<usize>> = BTreeMap::new();
-    for (index, (state, grad)) in active.iter_mut().enumerate() {
+    for (index, (_, state, grad)) in active.iter_mut().enumerate() {
         state.step += 1;
         let target = state.master.as_ref().unwrap_or(&state.param);
         if grad.kind() != target.kind() {
@@ -356,28 +461,48 @@ fn fused_group_update(states: &mut [ParamState], h: Hyper) -> Result<(), OptimEr
         eps: h.eps,
     };
     for indices in partitions.values() {
-        let members: Vec<&(&mut ParamState, Tensor)> =
+        let members: Vec<&(usize, &mut ParamState, Tensor)> =
             indices.iter().map(|&i| &active[i]).collect();
         let targets: Vec<&Tensor> = members
             .iter()
-            .map(|(s, _)| s.master.as_ref().unwrap_or(&s.param))
+            .map(|(_, s, _)| s.master.as_ref().unwrap_or(&s.param))
             .collect();
-        let grads: Vec<&Tensor> = members.iter().map(|(_, g)| g).collect();
-        let exp_avgs: Vec<&Tensor> = members.iter().map(|(s, _)| &s.exp_avg).collect();
-        let exp_avg_sqs: Vec<&Tensor> = members.iter().map(|(s, _)| &s.exp_avg_sq).collect();
+        let grads: Vec<&Tensor> = members.iter().map(|(_, _, g)| g).collect();
+        let exp_avgs: Vec<&Tensor> = members.iter().map(|(_, s, _)| &s.exp_avg).collect();
+        let exp_avg_sqs: Vec<&Tensor> = members.iter().map(|(_, s, _)| &s.exp_avg_sq).collect();
         let steps: Vec<&Tensor> = members
             .iter()
-            .map(|(s, _)| s.step_tensor.as_ref().expect("made above"))
+            .map(|(_, s, _)| s.step_tensor.as_ref().expect("made above"))
             .collect();
-        foreach_add_scalar_(&steps, 1.0)?;
-        fused_adamw_(&targets, &grads, &exp_avgs, &exp_avg_sqs, &steps, hyper)?;
+        let device_gate = match gate {
+            Some(gate) => {
+                foreach_add_tensor_(&steps, gate.counts)?;
+                Some(DeviceGate {
+                    lr: gate.lr,
+                    found_inf: gate.found_inf,
+                })
+            }
+            None => {
+                foreach_add_scalar_(&steps, 1.0)?;
+                None
+            }
+        };
+        fused_adamw_(
+            &targets,
+            &grads,
+            &exp_avgs,
+            &exp_avg_sqs,
+            &steps,
+            hyper,
+            device_gate,
+        )?;
         let (params, masters): (Vec<&Tensor>, Vec<&Tensor>) = members
             .iter()
-            .filter_map(|(s, _)| s.master.as_ref().map(|m| (&s.param, m)))
+            .filter_map(|(_, s, _)| s.master.as_ref().map(|m| (&s.param, m)))
             .unzip();
         foreach_copy_(&params, &masters)?;
     }
-    Ok(())
+    Ok(active.into_iter().map(|(index, _, _)| index).collect())
 }
 
 #[cfg(test)]
@@ -622,6 +747,106 @@ mod tests {
             ..AdamWConfig::default()
         };
         AdamW::new(groups, config).unwrap()
+    }
+
+    /// Four steps whose second has a non-finite gradient: skipped by the host (no step) or
+    /// on the device (`step_gated` with found_inf = 1, then settled), the parameters, the
+    /// moments and every step count end the same, in fp32 and with bf16 parameters.
+    #[test]
+    fn a_step_gated_on_the_device_skips_as_the_host_does() {
+        for kind in [Kind::Float, Kind::BFloat16] {
+            let run = |gated: bool| {
+                let a = Tensor::from_slice(&[1.0f32, -0.5, 2.0, 0.25])
+                    .to_kind(kind)
+                    .set_requires_grad(true);
+                let b = Tensor::from_slice(&[0.75f32, -3.0])
+                    .to_kind(kind)
+                    .set_requires_grad(true);
+                let mut opt = fused(&[("a", &a), ("b", &b)]);
+                for step in 0..4 {
+                    opt.set_lr_factor(1.0 - 0.2 * step as f64).unwrap();
+                    opt.zero_grad();
+                    let scale = if step == 1 {
+                        f64::NAN
+                    } else {
+                        step as f64 + 1.0
+                    };
+                    ((&a * &a).sum(Kind::Float) * scale + (&b * 0.5).sum(Kind::Float)).backward();
+                    let skipped = step == 1;
+                    if gated {
+                        let found_inf = Tensor::from(if skipped { 1.0f32 } else { 0.0 });
+                        opt.step_gated(&found_inf).unwrap();
+                        opt.settle_gated_step(skipped);
+                    } else if !skipped {
+                        opt.step().unwrap();
+                    }
+                }
+                let state: BTreeMap<String, Tensor> = opt.state_tensors().into_iter().collect();
+                (opt.step_count(), state, [a, b])
+            };
+            let (host_steps, host_state, host_params) = run(false);
+            let (device_steps, device_state, device_params) = run(true);
+            assert_eq!((host_steps, device_steps), (3, 3), "{kind:?}");
+            assert_eq!(
+                host_state.keys().collect::<Vec<_>>(),
+                device_state.keys().collect::<Vec<_>>()
+            );
+            for (name, host) in &host_state {
+                let device = &device_state[name];
+                // The gated kernel reads its rate as float32.
+                let diff = (host.to_kind(Kind::Double) - device.to_kind(Kind::Double))
+                    .abs()
+                    .max()
+                    .double_value(&[]);
+                assert!(diff < 1e-6, "{kind:?} {name}: max |diff| {diff}");
+            }
+            for (host, device) in host_params.iter().zip(&device_params) {
+                assert!(host.to_kind(Kind::Float).allclose(
+                    &device.to_kind(Kind::Float),
+                    1e-6,
+                    1e-6,
+                    false
+                ));
+                assert!(
+                    device.isfinite().all().int64_value(&[]) == 1,
+                    "{kind:?}: {device}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_gated_step_needs_the_fused_kernel_and_its_settling() {
+        let a = Tensor::from_slice(&[1.0f32, 2.0]).set_requires_grad(true);
+        let mut per_parameter = AdamW::new(
+            vec![ParamGroup {
+                name: "g".into(),
+                params: vec![("a".into(), a.shallow_clone())],
+                lr: 1e-2,
+                weight_decay: None,
+            }],
+            AdamWConfig::default(),
+        )
+        .unwrap();
+        (&a * &a).sum(Kind::Float).backward();
+        let found_inf = Tensor::from(0.0f32);
+        let error = per_parameter
+            .step_gated(&found_inf)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            error.contains("optim.implementation") && error.contains("`g`"),
+            "{error}"
+        );
+
+        let mut opt = fused(&[("a", &a)]);
+        opt.step_gated(&found_inf).unwrap();
+        let error = opt.step_gated(&found_inf).unwrap_err().to_string();
+        assert!(error.contains("settled"), "{error}");
+        opt.settle_gated_step(false);
+        opt.step_gated(&found_inf).unwrap();
+        opt.settle_gated_step(true);
+        assert_eq!(opt.step_count(), 1);
     }
 
     #[test]

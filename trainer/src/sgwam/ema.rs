@@ -13,10 +13,17 @@ use tch::{Device, Kind, Tensor, nn};
 use super::config::SgWamConfig;
 use super::policy::{DYNAMICS_TOKENS, PREDICTOR_PROJECTOR, VLM, encode_with_dynamics_tokens};
 use super::world_predictor::PredictionProjector;
-use crate::aten_ext::{foreach_copy_, foreach_lerp_scalar_};
+use crate::aten_ext::{foreach_copy_, foreach_lerp_scalar_, foreach_lerp_tensor_};
 use crate::error::ModelError;
 use crate::optim::OptimError;
 use crate::qwen3_5::{MultimodalBatch, Qwen3_5Config, Qwen3_5Model};
+
+/// The EMA rule's weight 1 − μ: a host scalar, or a tensor the device reads.
+#[derive(Clone, Copy)]
+enum Weight<'a> {
+    Host(f64),
+    Device(&'a Tensor),
+}
 
 #[derive(Debug)]
 pub struct EmaTarget {
@@ -98,7 +105,23 @@ impl EmaTarget {
     /// when [`Self::follow_masters`] gave them (the bf16 parameter is its rounding), else
     /// the online parameter itself.
     pub fn update(&self) -> Result<(), OptimError> {
-        let weight = 1.0 - self.momentum;
+        self.apply_rule(Weight::Host(1.0 - self.momentum))
+    }
+
+    /// [`Self::update`] skipped on the device where `found_inf` (one float32 element on the
+    /// pathway's device: 1 for a step the optimizer skipped, see
+    /// [`crate::optim::AdamW::step_gated`]) is 1: the rule's weight becomes
+    /// (1 − μ)(1 − found_inf), so nothing is read back and the update can be replayed from a
+    /// CUDA graph.
+    pub fn update_gated(&self, found_inf: &Tensor) -> Result<(), OptimError> {
+        let weight = found_inf
+            .f_neg()?
+            .f_add_scalar(1.0)?
+            .f_mul_scalar(1.0 - self.momentum)?;
+        self.apply_rule(Weight::Device(&weight))
+    }
+
+    fn apply_rule(&self, weight: Weight) -> Result<(), OptimError> {
         let _guard = tch::no_grad_guard();
         let online: Vec<Tensor> = match (&self.online_masters, &self.masters) {
             (Some(sources), _) => sources.iter().map(Tensor::shallow_clone).collect(),
@@ -111,13 +134,17 @@ impl EmaTarget {
         };
         let online: Vec<&Tensor> = online.iter().collect();
         let ema: Vec<&Tensor> = self.pairs.iter().map(|(ema, _)| ema).collect();
+        let lerp = |targets: &[&Tensor]| match weight {
+            Weight::Host(weight) => foreach_lerp_scalar_(targets, &online, weight),
+            Weight::Device(weight) => foreach_lerp_tensor_(targets, &online, weight),
+        };
         match &self.masters {
             Some(masters) => {
                 let masters: Vec<&Tensor> = masters.iter().collect();
-                foreach_lerp_scalar_(&masters, &online, weight)?;
+                lerp(&masters)?;
                 foreach_copy_(&ema, &masters)?;
             }
-            None => foreach_lerp_scalar_(&ema, &online, weight)?,
+            None => lerp(&ema)?,
         }
         Ok(())
     }

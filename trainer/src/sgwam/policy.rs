@@ -353,6 +353,15 @@ impl SgWamPolicy {
         }
     }
 
+    /// [`Self::update_ema`] skipped on the device where `found_inf` is 1
+    /// ([`EmaTarget::update_gated`]).
+    pub fn update_ema_gated(&self, found_inf: &Tensor) -> Result<(), crate::optim::OptimError> {
+        match &self.ema {
+            Some(ema) => ema.update_gated(found_inf),
+            None => Ok(()),
+        }
+    }
+
     /// Sets how the deployed policy's chunks are integrated (the noise scale and the Euler
     /// steps of `model.action_expert`); checked as the config checks them.
     pub fn set_inference(&mut self, settings: InferenceSettings) -> Result<(), ModelError> {

@@ -151,6 +151,57 @@ fn ema_starts_equal_and_follows_the_closed_form() {
     );
 }
 
+/// The device-gated EMA rule: with found_inf 0 it is the rule itself, with 1 it leaves
+/// every EMA tensor as it was, although the online weights moved.
+#[test]
+fn a_gated_ema_update_moves_as_the_rule_or_not_at_all() {
+    let mut config = SgWamConfig::tiny();
+    config.world_model.ema_momentum = 0.9;
+    let gated = policy(&config);
+    let plain = policy(&config);
+    let snapshot = |p: &SgWamPolicy| -> Vec<(String, Tensor)> {
+        let mut named: Vec<_> = p
+            .ema
+            .as_ref()
+            .unwrap()
+            .named_tensors()
+            .into_iter()
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        named.into_iter().map(|(n, t)| (n, t.copy())).collect()
+    };
+    let nudge = |p: &SgWamPolicy| {
+        tch::no_grad(|| {
+            for (_, online) in p.vs.variables() {
+                let _ = online.shallow_clone().g_add_(&(online.ones_like() * 0.01));
+            }
+        });
+    };
+    // Both policies start from the same seed, so their weights agree.
+    assert!(
+        snapshot(&gated)
+            .iter()
+            .zip(snapshot(&plain))
+            .all(|(a, b)| a.1.equal(&b.1))
+    );
+    nudge(&gated);
+    nudge(&plain);
+    let before = snapshot(&gated);
+    gated.update_ema_gated(&Tensor::from(1.0f32)).unwrap();
+    for ((name, was), (_, now)) in before.iter().zip(snapshot(&gated)) {
+        assert!(was.equal(&now), "{name} moved on a skipped step");
+    }
+    gated.update_ema_gated(&Tensor::from(0.0f32)).unwrap();
+    plain.update_ema().unwrap();
+    let mut moved = 0;
+    for ((name, a), (_, b)) in snapshot(&gated).iter().zip(snapshot(&plain)) {
+        let diff = (a - &b).abs().max().double_value(&[]);
+        assert!(diff < 1e-7, "{name}: max |diff| {diff} from the rule");
+        moved += usize::from(!a.equal(&before.iter().find(|(n, _)| n == name).unwrap().1));
+    }
+    assert!(moved > 0, "the counted step moved the EMA");
+}
+
 #[test]
 fn dynamics_tokens_follow_the_prompt_with_continuing_positions() {
     let config = SgWamConfig::tiny();

@@ -10,6 +10,9 @@ fn the_bench_reports_phases_and_what_a_step_runs() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let mut config = sgwam_trainer::train::TrainConfig::demo();
+    // The fused AdamW, which the step gated on the device needs (a CPU defaults to the
+    // per-parameter update).
+    config.optim.adamw.implementation = sgwam_trainer::optim::adamw::AdamWImplementation::Fused;
     config.data = sgwam_trainer::train::config::DataConfig::Synthetic {
         episodes: 2,
         image_size: 32,
@@ -88,6 +91,7 @@ fn the_bench_reports_phases_and_what_a_step_runs() {
         "{captured}"
     );
     assert!(captured["replay_s"].is_null(), "{captured}");
+    assert_eq!(captured["eager_step_skipped"], false, "{captured}");
     // The batch search: 2, then 4, the bound; both run on the CPU.
     let search = &lines[1];
     assert_eq!(search["bench"], "largest_batch", "{search}");
