@@ -560,6 +560,7 @@ fn model_step_graph(
         let fused = optimizer.config().implementation.resolve(false) == AdamWImplementation::Fused;
         let mut line = eager;
         if fused {
+            optimizer.write_gated_lrs()?;
             let found_inf = whole_step(policy, optimizer, &batch, mode, clip_norm)?;
             let skipped = found_inf.double_value(&[]) > 0.5;
             optimizer.settle_gated_step(skipped);
@@ -598,11 +599,14 @@ fn model_step_graph(
     // decided on the device; eager, it reads the flag back once to settle the optimizer's
     // counts, as a replayed step would. Timed only: each run trains on.
     let mut step = || -> anyhow::Result<()> {
+        optimizer.write_gated_lrs()?;
         let found_inf = whole_step(policy, optimizer, &batch, mode, clip_norm)?;
         optimizer.settle_gated_step(found_inf.double_value(&[]) > 0.5);
         Ok(())
     };
     let eager_step_s = mean_seconds(device, repeats, &mut step)?;
+    // The rates stay outside the graph: each replay reads the tensors as they are then.
+    optimizer.write_gated_lrs()?;
     let captured = CudaGraph::capture(device, || {
         whole_step(policy, optimizer, &batch, mode, clip_norm)
     });
@@ -642,8 +646,9 @@ fn model_half(
 }
 
 /// [`model_half`], then clipping, the skip flag (a non-finite loss or gradient norm), AdamW
-/// and the EMA update gated on it: a training step that never reads the device. Returns the
-/// flag (float32, 1 = skipped).
+/// and the EMA update gated on it: a training step that never reads the device, at the
+/// rates [`sgwam_trainer::optim::AdamW::write_gated_lrs`] last wrote. Returns the flag
+/// (float32, 1 = skipped).
 fn whole_step(
     policy: &sgwam_trainer::sgwam::policy::SgWamPolicy,
     optimizer: &mut sgwam_trainer::optim::AdamW,

@@ -221,8 +221,8 @@ impl AdamW {
     /// a non-finite loss or gradient, else 0) is 1, as torch's fused AdamW does behind a
     /// gradient scaler. Nothing here reads the device, so a step can be captured in a CUDA
     /// graph and replayed; the host's counts follow once [`Self::settle_gated_step`] tells
-    /// whether it counted. Every group must run the fused kernel (`optim.implementation`
-    /// `fused`, or `auto` on a GPU).
+    /// whether it counted. The rates are those [`Self::write_gated_lrs`] last wrote. Every
+    /// group must run the fused kernel (`optim.implementation` `fused`, or `auto` on a GPU).
     pub fn step_gated(&mut self, found_inf: &Tensor) -> Result<(), OptimError> {
         if self.unsettled.is_some() {
             return Err(OptimError::Config {
@@ -251,15 +251,14 @@ impl AdamW {
                     ),
                 });
             }
-            let lr = match &group.lr_tensor {
-                Some(lr) => lr.shallow_clone(),
-                None => {
-                    let lr = Tensor::f_zeros([], (Kind::Float, device))?;
-                    group.lr_tensor = Some(lr.shallow_clone());
-                    lr
-                }
-            };
-            let _ = lr.shallow_clone().f_fill_(group.lr)?;
+            let lr = group.lr_tensor.as_ref().ok_or_else(|| OptimError::Config {
+                key: "optim".into(),
+                message: format!(
+                    "group `{}` has no learning-rate tensor: write_gated_lrs comes first",
+                    group.name
+                ),
+            })?;
+            let lr = lr.shallow_clone();
             let hyper = Hyper {
                 lr: group.lr,
                 weight_decay: group.weight_decay,
@@ -278,6 +277,24 @@ impl AdamW {
         self.step_count += 1;
         self.unsettled = Some(updated);
         self.flatten_new_gradients()
+    }
+
+    /// Writes each group's current learning rate into the tensor [`Self::step_gated`] reads
+    /// (made on first use on the group's device). Outside a captured step: a replay reads
+    /// whatever these hold, so the schedule reaches it through them.
+    pub fn write_gated_lrs(&mut self) -> Result<(), OptimError> {
+        let _guard = tch::no_grad_guard();
+        for group in &mut self.groups {
+            let Some(device) = group.params.first().map(|s| s.param.device()) else {
+                continue;
+            };
+            if group.lr_tensor.is_none() {
+                group.lr_tensor = Some(Tensor::f_zeros([], (Kind::Float, device))?);
+            }
+            let lr = group.lr_tensor.as_ref().expect("made above");
+            let _ = lr.shallow_clone().f_fill_(group.lr)?;
+        }
+        Ok(())
     }
 
     /// Whether the device skipped the last [`Self::step_gated`] (its `found_inf`, read
@@ -775,6 +792,7 @@ mod tests {
                     let skipped = step == 1;
                     if gated {
                         let found_inf = Tensor::from(if skipped { 1.0f32 } else { 0.0 });
+                        opt.write_gated_lrs().unwrap();
                         opt.step_gated(&found_inf).unwrap();
                         opt.settle_gated_step(skipped);
                     } else if !skipped {
@@ -840,6 +858,9 @@ mod tests {
         );
 
         let mut opt = fused(&[("a", &a)]);
+        let error = opt.step_gated(&found_inf).unwrap_err().to_string();
+        assert!(error.contains("write_gated_lrs"), "{error}");
+        opt.write_gated_lrs().unwrap();
         opt.step_gated(&found_inf).unwrap();
         let error = opt.step_gated(&found_inf).unwrap_err().to_string();
         assert!(error.contains("settled"), "{error}");
