@@ -50,6 +50,16 @@ namespace {
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
+// The lower triangle with the diagonal, and Γ_ij = exp(c_i - c_j) on it (zero above).
+std::tuple<at::Tensor, at::Tensor> decays(const at::Tensor& cum) {
+  const auto size = cum.size(-1);
+  auto lower = at::ones({size, size}, cum.options().dtype(at::kBool)).tril();
+  auto gamma = (cum.unsqueeze(-1) - cum.unsqueeze(-2))
+                   .masked_fill(lower.logical_not(), -std::numeric_limits<double>::infinity())
+                   .exp();
+  return {lower, gamma};
+}
+
 // P, K_Γ and T from the products, the cumulative decay and β, in ATen operators (the CPU's
 // form, and a GPU's where the kernels cannot be compiled).
 std::tuple<at::Tensor, at::Tensor, at::Tensor> build_aten(const at::Tensor& skk,
@@ -57,10 +67,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> build_aten(const at::Tensor& skk,
                                                          const at::Tensor& cum,
                                                          const at::Tensor& beta) {
   const auto size = cum.size(-1);
-  auto lower = at::ones({size, size}, cum.options().dtype(at::kBool)).tril();
-  auto gamma = (cum.unsqueeze(-1) - cum.unsqueeze(-2))
-                   .masked_fill(lower.logical_not(), -std::numeric_limits<double>::infinity())
-                   .exp();
+  const auto gamma = std::get<1>(decays(cum));
   auto p = sqk * gamma;
   auto kg = (skk * gamma).tril(-1);
   auto eye = at::eye(size, cum.options()).expand_as(kg);
@@ -75,11 +82,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> build_aten(const at::Tensor& skk,
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> grads_aten(
     const at::Tensor& dp_raw, const at::Tensor& da_raw, const at::Tensor& p,
     const at::Tensor& kg, const at::Tensor& cum, const at::Tensor& beta) {
-  const auto size = cum.size(-1);
-  auto lower = at::ones({size, size}, cum.options().dtype(at::kBool)).tril();
-  auto gamma = (cum.unsqueeze(-1) - cum.unsqueeze(-2))
-                   .masked_fill(lower.logical_not(), -std::numeric_limits<double>::infinity())
-                   .exp();
+  auto [lower, gamma] = decays(cum);
   auto dp = dp_raw.masked_fill(lower.logical_not(), 0.0);
   auto da = (-da_raw).tril(-1);
   auto b = beta.unsqueeze(-1);

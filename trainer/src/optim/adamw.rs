@@ -267,8 +267,7 @@ impl AdamW {
                 eps,
             };
             let gate = Gate {
-                lr: &lr,
-                found_inf,
+                kernel: DeviceGate { lr: &lr, found_inf },
                 counts: &counts,
             };
             let active = fused_group_update(&mut group.params, hyper, Some(gate))?;
@@ -427,8 +426,7 @@ impl ParamState {
 /// A gated step's device-side inputs (see [`AdamW::step_gated`]).
 #[derive(Clone, Copy)]
 struct Gate<'a> {
-    lr: &'a Tensor,
-    found_inf: &'a Tensor,
+    kernel: DeviceGate<'a>,
     /// `1 - found_inf`: what each step count moves by.
     counts: &'a Tensor,
 }
@@ -491,19 +489,10 @@ fn fused_group_update(
             .iter()
             .map(|(_, s, _)| s.step_tensor.as_ref().expect("made above"))
             .collect();
-        let device_gate = match gate {
-            Some(gate) => {
-                foreach_add_tensor_(&steps, gate.counts)?;
-                Some(DeviceGate {
-                    lr: gate.lr,
-                    found_inf: gate.found_inf,
-                })
-            }
-            None => {
-                foreach_add_scalar_(&steps, 1.0)?;
-                None
-            }
-        };
+        match gate {
+            Some(gate) => foreach_add_tensor_(&steps, gate.counts)?,
+            None => foreach_add_scalar_(&steps, 1.0)?,
+        }
         fused_adamw_(
             &targets,
             &grads,
@@ -511,7 +500,7 @@ fn fused_group_update(
             &exp_avg_sqs,
             &steps,
             hyper,
-            device_gate,
+            gate.map(|gate| gate.kernel),
         )?;
         let (params, masters): (Vec<&Tensor>, Vec<&Tensor>) = members
             .iter()
