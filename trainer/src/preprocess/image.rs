@@ -235,6 +235,22 @@ impl Pixels {
         }
     }
 
+    /// The tensor held.
+    pub fn tensor(&self) -> &Tensor {
+        match self {
+            Self::Patches(patches) => patches,
+            Self::Images { images, .. } => images,
+        }
+    }
+
+    /// The settings that turn the images into patches (None for patches), as text.
+    pub fn settings(&self) -> Option<String> {
+        match self {
+            Self::Patches(_) => None,
+            Self::Images { config, .. } => Some(format!("{config:?}")),
+        }
+    }
+
     pub fn shallow_clone(&self) -> Self {
         match self {
             Self::Patches(patches) => Self::Patches(patches.shallow_clone()),

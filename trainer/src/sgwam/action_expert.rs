@@ -11,6 +11,26 @@ use super::config::{ActionExpertConfig, TauSampling};
 use super::layers::{AdaptiveLayerNorm, FeedForward, MultiHeadAttention, sinusoidal_embedding};
 use crate::qwen3_5::upload::upload;
 
+/// The flow-matching draws of one batch: τ `[B·K]` and ε `[B·K, H, action_dim]`, sample-major
+/// (see [`ActionExpert::sample_flow_noise`]). Tensors of their own, so a step can be handed
+/// them on the device before it starts (a replayed CUDA graph reads its inputs, it draws
+/// nothing on the host).
+#[derive(Debug)]
+pub struct FlowDraws {
+    pub tau: Tensor,
+    pub noise: Tensor,
+}
+
+impl FlowDraws {
+    /// Each tensor through `f` (moving, copying).
+    pub fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> Self {
+        Self {
+            tau: f(&self.tau),
+            noise: f(&self.noise),
+        }
+    }
+}
+
 /// How a deployed chunk is integrated, overriding the checkpoint's
 /// `model.action_expert.inference_noise_scale` and `inference_steps` where given (the
 /// `--noise-scale` and `--inference-steps` flags of the tools that act or probe).
@@ -197,7 +217,7 @@ impl ActionExpert {
     /// do not depend on the batch or rank it lands in, so a data-parallel run computes what a
     /// single process with the whole batch computes; K = 1 draws what every earlier K = 1 run
     /// drew.
-    pub fn sample_flow_noise(&self, seeds: &[i64], device: tch::Device) -> (Tensor, Tensor) {
+    pub fn sample_flow_noise(&self, seeds: &[i64], device: tch::Device) -> FlowDraws {
         let draws = self.config.flow_samples;
         let shape = [draws, self.config.horizon, self.config.action_dim];
         let (taus, noises): (Vec<Tensor>, Vec<Tensor>) = seeds
@@ -208,10 +228,10 @@ impl ActionExpert {
                 (tau, Tensor::randn(shape, (Kind::Float, tch::Device::Cpu)))
             })
             .unzip();
-        (
-            upload(&Tensor::cat(&taus, 0), device),
-            upload(&Tensor::cat(&noises, 0), device),
-        )
+        FlowDraws {
+            tau: upload(&Tensor::cat(&taus, 0), device),
+            noise: upload(&Tensor::cat(&noises, 0), device),
+        }
     }
 
     /// The conditional flow-matching loss: mean squared error between the predicted velocity
@@ -222,26 +242,26 @@ impl ActionExpert {
         &self,
         actions: &Tensor,
         action_mask: &Tensor,
-        noise_seeds: &[i64],
+        draws: &FlowDraws,
         context: &Tensor,
         context_mask: Option<&Tensor>,
     ) -> Tensor {
-        let draws = self.config.flow_samples;
+        let k = self.config.flow_samples;
         let repeat = |t: &Tensor| {
-            if draws == 1 {
+            if k == 1 {
                 t.shallow_clone()
             } else {
-                t.repeat_interleave_self_int(draws, Some(0), None)
+                t.repeat_interleave_self_int(k, Some(0), None)
             }
         };
-        let (tau, noise) = self.sample_flow_noise(noise_seeds, actions.device());
+        let FlowDraws { tau, noise } = draws;
         let actions = repeat(actions);
         let noise = noise.to_kind(actions.kind());
         let tau_b = tau.view([-1, 1, 1]);
         let noisy = &tau_b * &actions + (-&tau_b + 1.0) * &noise;
         let context = repeat(&self.project_context(context));
         let context_mask = context_mask.map(repeat);
-        let velocity = self.velocity_projected(&noisy, &tau, &context, context_mask.as_ref());
+        let velocity = self.velocity_projected(&noisy, tau, &context, context_mask.as_ref());
         // Per-draw mean over valid steps, then the mean over all draws (K per sample): unlike
         // one mean over all valid entries, this does not depend on how samples are split
         // between ranks.
@@ -303,16 +323,17 @@ mod tests {
         let _ = action_mask.get(1).narrow(0, 5, 3).fill_(0.0);
         let seeds = [11, 12];
 
+        let draws = expert.sample_flow_noise(&seeds, tch::Device::Cpu);
         let loss = expert.loss(
             &actions,
             &action_mask,
-            &seeds,
+            &draws,
             &context,
             Some(&context_mask),
         );
 
         // The same objective written out: each draw of each sample on its own.
-        let (tau, noise) = expert.sample_flow_noise(&seeds, tch::Device::Cpu);
+        let FlowDraws { tau, noise } = expert.sample_flow_noise(&seeds, tch::Device::Cpu);
         assert_eq!(tau.size(), [6]);
         let mut total = 0.0;
         for sample in 0..batch {
@@ -341,7 +362,10 @@ mod tests {
 
         // Each sample's draws come from its seed alone: the second sample's are the same
         // whether or not the first is in the batch.
-        let (tau_alone, noise_alone) = expert.sample_flow_noise(&seeds[1..], tch::Device::Cpu);
+        let FlowDraws {
+            tau: tau_alone,
+            noise: noise_alone,
+        } = expert.sample_flow_noise(&seeds[1..], tch::Device::Cpu);
         assert!(tau_alone.equal(&tau.narrow(0, 3, 3)));
         assert!(noise_alone.equal(&noise.narrow(0, 3, 3)));
         // And the draws of one sample differ from each other.

@@ -98,6 +98,7 @@ impl BatchBuilder {
             )?,
             teacher_features,
             noise_seeds: samples.iter().map(|s| (s.noise_seed >> 1) as i64).collect(),
+            flow_draws: None,
         };
         Ok(batch.to_device(device))
     }
@@ -260,6 +261,86 @@ impl TrainingBatch {
         self.map(pin, pin)
     }
 
+    /// A copy of every tensor on `device`, token ids and masks included: the buffers a
+    /// captured step reads, which later batches of the same shape are copied into.
+    pub fn static_copy(&self, device: Device) -> Self {
+        let copy = |t: Tensor| t.to_device(device).copy();
+        self.shallow_clone().map(copy, copy)
+    }
+
+    /// The batch sharing its tensors.
+    pub fn shallow_clone(&self) -> Self {
+        let multimodal = |b: &MultimodalBatch| MultimodalBatch {
+            input_ids: b.input_ids.shallow_clone(),
+            attention_mask: b.attention_mask.shallow_clone(),
+            pixel_values: b.pixel_values.shallow_clone(),
+            image_grid_thw: b.image_grid_thw.clone(),
+            layout: b.layout.as_ref().map(|l| l.map(Tensor::shallow_clone)),
+        };
+        Self {
+            current: multimodal(&self.current),
+            future: multimodal(&self.future),
+            main_view_tokens: self.main_view_tokens.shallow_clone(),
+            actions: self.actions.shallow_clone(),
+            action_mask: self.action_mask.shallow_clone(),
+            intervening_actions: self.intervening_actions.shallow_clone(),
+            teacher_features: self.teacher_features.as_ref().map(Tensor::shallow_clone),
+            noise_seeds: self.noise_seeds.clone(),
+            flow_draws: self
+                .flow_draws
+                .as_ref()
+                .map(|d| d.map(Tensor::shallow_clone)),
+        }
+    }
+
+    /// Every tensor of the batch, in a fixed order.
+    pub fn tensors(&self) -> Vec<&Tensor> {
+        let mut out = Vec::new();
+        for b in [&self.current, &self.future] {
+            out.extend([&b.input_ids, &b.attention_mask, b.pixel_values.tensor()]);
+            if let Some(l) = &b.layout {
+                out.extend([&l.position_ids, &l.next_position, &l.image_slots]);
+                let p = &l.patches;
+                out.extend([&p.rows, &p.cols, &p.taps, &p.tap_weights]);
+            }
+        }
+        out.extend([
+            &self.main_view_tokens,
+            &self.actions,
+            &self.action_mask,
+            &self.intervening_actions,
+        ]);
+        out.extend(&self.teacher_features);
+        if let Some(draws) = &self.flow_draws {
+            out.extend([&draws.tau, &draws.noise]);
+        }
+        out
+    }
+
+    /// What fixes the kernels a step of this batch runs: every tensor's shape and dtype and
+    /// the host-side layout (grids, padding, attention segments, pixel settings). Batches
+    /// with the same key can share one captured step.
+    pub fn shape_key(&self) -> String {
+        let tensors: Vec<(Vec<i64>, Kind)> = self
+            .tensors()
+            .iter()
+            .map(|t| (t.size(), t.kind()))
+            .collect();
+        let host = |b: &MultimodalBatch| {
+            let layout = b
+                .layout
+                .as_ref()
+                .map(|l| (l.padded, l.patches.segments.clone()));
+            (b.image_grid_thw.clone(), layout, b.pixel_values.settings())
+        };
+        format!(
+            "{tensors:?} {:?} {:?} {}",
+            host(&self.current),
+            host(&self.future),
+            self.noise_seeds.len()
+        )
+    }
+
     /// `f` over the batch's tensors, `tokens` over its token ids and masks.
     fn map(self, f: impl Fn(Tensor) -> Tensor, tokens: impl Fn(Tensor) -> Tensor) -> Self {
         let multimodal = |b: MultimodalBatch| MultimodalBatch {
@@ -278,6 +359,9 @@ impl TrainingBatch {
             intervening_actions: f(self.intervening_actions),
             teacher_features: self.teacher_features.map(&f),
             noise_seeds: self.noise_seeds,
+            flow_draws: self
+                .flow_draws
+                .map(|draws| draws.map(|t| f(t.shallow_clone()))),
         }
     }
 }

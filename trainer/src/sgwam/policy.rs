@@ -5,7 +5,7 @@
 
 use tch::{Device, Kind, Tensor, nn};
 
-use super::action_expert::{ActionExpert, InferenceSettings};
+use super::action_expert::{ActionExpert, FlowDraws, InferenceSettings};
 use super::config::SgWamConfig;
 use super::ema::EmaTarget;
 use super::geometry::{GeometryProjector, geometry_loss};
@@ -43,6 +43,9 @@ pub struct TrainingBatch {
     pub teacher_features: Option<Tensor>,
     /// Per-sample seeds of the flow-matching draws (τ, ε).
     pub noise_seeds: Vec<i64>,
+    /// Those draws, when made ahead of the step ([`SgWamPolicy::draw_flow`]); otherwise the
+    /// loss draws them from `noise_seeds` itself. The same values either way.
+    pub flow_draws: Option<FlowDraws>,
 }
 
 /// The VLM's last-layer states over `[image/language tokens, dynamics tokens]`.
@@ -244,6 +247,13 @@ impl SgWamPolicy {
         encode_with_dynamics_tokens(&self.vlm, &self.dynamics_tokens, batch)
     }
 
+    /// The flow-matching draws of `batch` (from its samples' seeds, on the host, then
+    /// uploaded without waiting), which the loss reads from `batch.flow_draws` when set.
+    pub fn draw_flow(&self, batch: &TrainingBatch) -> FlowDraws {
+        self.action_expert
+            .sample_flow_noise(&batch.noise_seeds, batch.actions.device())
+    }
+
     /// L_act + λ_geo L_geo + λ_pred L_pred for one batch.
     pub fn losses(&self, batch: &TrainingBatch) -> Result<Losses, ModelError> {
         let targets = self.ema_targets(batch)?;
@@ -284,10 +294,18 @@ impl SgWamPolicy {
             mode,
             recompute,
         )?;
+        let drawn;
+        let draws = match &batch.flow_draws {
+            Some(draws) => draws,
+            None => {
+                drawn = self.draw_flow(batch);
+                &drawn
+            }
+        };
         let act = self.action_expert.loss(
             &batch.actions,
             &batch.action_mask,
-            &batch.noise_seeds,
+            draws,
             &context.hidden,
             context.mask.as_ref(),
         );
