@@ -19,7 +19,7 @@ mod config;
 mod flat;
 mod state;
 
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 
 use tch::{Kind, Tensor};
 
@@ -84,10 +84,19 @@ pub struct AdamW {
     step_count: u64,
     /// The fused groups' gradients, in flat buffers from their first step on.
     flat: Vec<FlatBuffer>,
-    /// The parameters (group, index) a gated step updated, until
+    /// The parameters each gated step updated, oldest first, until
     /// [`AdamW::settle_gated_step`] says whether the device skipped it.
-    unsettled: Option<Vec<(usize, usize)>>,
+    unsettled: VecDeque<GatedUpdates>,
 }
+
+/// Gated steps queued before the oldest is settled: the one being read and the one queued
+/// behind it ([`crate::train::Trainer::run`]); more means a caller forgot to settle.
+const MAX_UNSETTLED: usize = 2;
+
+/// The parameters (group, index) one gated step updated: what a replay of its captured
+/// kernels updates again ([`AdamW::count_replayed_step`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GatedUpdates(Vec<(usize, usize)>);
 
 impl AdamW {
     /// Validates hyperparameters and names (as torch does) and allocates zero moments, so
@@ -130,7 +139,7 @@ impl AdamW {
             groups: built,
             step_count: 0,
             flat: Vec::new(),
-            unsettled: None,
+            unsettled: VecDeque::new(),
         })
     }
 
@@ -224,12 +233,7 @@ impl AdamW {
     /// whether it counted. The rates are those [`Self::write_gated_lrs`] last wrote. Every
     /// group must run the fused kernel (`optim.implementation` `fused`, or `auto` on a GPU).
     pub fn step_gated(&mut self, found_inf: &Tensor) -> Result<(), OptimError> {
-        if self.unsettled.is_some() {
-            return Err(OptimError::Config {
-                key: "optim".into(),
-                message: "a gated step ran before the one before it was settled".into(),
-            });
-        }
+        self.check_unsettled("a gated step")?;
         let _guard = tch::no_grad_guard();
         self.reattach_flat_gradients()?;
         self.cast_flat_gradients()?;
@@ -274,8 +278,40 @@ impl AdamW {
             updated.extend(active.into_iter().map(|param| (index, param)));
         }
         self.step_count += 1;
-        self.unsettled = Some(updated);
+        self.unsettled.push_back(GatedUpdates(updated));
         self.flatten_new_gradients()
+    }
+
+    /// The parameters the last [`Self::step_gated`] updated, until it is settled: taken
+    /// right after capturing a step, for [`Self::count_replayed_step`].
+    pub fn gated_updates(&self) -> Option<GatedUpdates> {
+        self.unsettled.back().cloned()
+    }
+
+    fn check_unsettled(&self, what: &str) -> Result<(), OptimError> {
+        if self.unsettled.len() >= MAX_UNSETTLED {
+            return Err(OptimError::Config {
+                key: "optim".into(),
+                message: format!(
+                    "{what} ran with {} gated steps before it not settled",
+                    self.unsettled.len()
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Counts a replay of a captured gated step on the host, as [`Self::step_gated`] counts
+    /// the step it queues (the replay moved the device's counts by `1 - found_inf`); settled
+    /// the same way.
+    pub fn count_replayed_step(&mut self, updates: &GatedUpdates) -> Result<(), OptimError> {
+        self.check_unsettled("a replayed step")?;
+        self.step_count += 1;
+        for &(group, param) in &updates.0 {
+            self.groups[group].params[param].step += 1;
+        }
+        self.unsettled.push_back(updates.clone());
+        Ok(())
     }
 
     /// Writes each group's current learning rate into the tensor [`Self::step_gated`] reads
@@ -296,10 +332,12 @@ impl AdamW {
         Ok(())
     }
 
-    /// Whether the device skipped the last [`Self::step_gated`] (its `found_inf`, read
-    /// back): a skipped step is taken back from the host's counts, as if it had not run.
+    /// Whether the device skipped the oldest unsettled [`Self::step_gated`] (its
+    /// `found_inf`, read back): a skipped step is taken back from the host's counts, as if it
+    /// had not run. Until then the host's counts include it (the device's own counts, which
+    /// the kernel reads, are right all along).
     pub fn settle_gated_step(&mut self, skipped: bool) {
-        let Some(updated) = self.unsettled.take() else {
+        let Some(GatedUpdates(updated)) = self.unsettled.pop_front() else {
             return;
         };
         if skipped {
@@ -759,6 +797,37 @@ mod tests {
     /// on the device (`step_gated` with found_inf = 1, then settled), the parameters, the
     /// moments and every step count end the same, in fp32 and with bf16 parameters.
     #[test]
+    fn a_replayed_step_is_counted_as_the_step_it_replays() {
+        let a = Tensor::from_slice(&[1.0f32, -0.5]).set_requires_grad(true);
+        let b = Tensor::from_slice(&[2.0f32]).set_requires_grad(true);
+        let counts = |opt: &AdamW| -> Vec<(String, i64)> {
+            let steps = opt.state_tensors().into_iter();
+            let steps = steps.filter(|(name, _)| name.starts_with("step."));
+            steps.map(|(name, t)| (name, t.int64_value(&[]))).collect()
+        };
+        let mut opt = fused(&[("a", &a), ("b", &b)]);
+        opt.write_gated_lrs().unwrap();
+        // Only `a` has a gradient: a replay updates what the captured step updated.
+        (&a * &a).sum(Kind::Float).backward();
+        assert_eq!(opt.gated_updates(), None);
+        opt.step_gated(&Tensor::from(0.0f32)).unwrap();
+        let updates = opt.gated_updates().unwrap();
+        opt.settle_gated_step(false);
+        // Two replays queued, settled oldest first: the first counts, the second is skipped.
+        opt.count_replayed_step(&updates).unwrap();
+        opt.count_replayed_step(&updates).unwrap();
+        assert!(opt.count_replayed_step(&updates).is_err());
+        assert_eq!(opt.step_count(), 3);
+        opt.settle_gated_step(false);
+        opt.settle_gated_step(true);
+        assert_eq!(opt.step_count(), 2);
+        assert_eq!(
+            counts(&opt),
+            vec![("step.a".into(), 2), ("step.b".into(), 0)]
+        );
+    }
+
+    #[test]
     fn a_step_gated_on_the_device_skips_as_the_host_does() {
         for kind in [Kind::Float, Kind::BFloat16] {
             let run = |gated: bool| {
@@ -850,10 +919,14 @@ mod tests {
         let error = opt.step_gated(&found_inf).unwrap_err().to_string();
         assert!(error.contains("write_gated_lrs"), "{error}");
         opt.write_gated_lrs().unwrap();
+        // One step may be queued behind the one being read, not two.
+        opt.step_gated(&found_inf).unwrap();
         opt.step_gated(&found_inf).unwrap();
         let error = opt.step_gated(&found_inf).unwrap_err().to_string();
         assert!(error.contains("settled"), "{error}");
+        // Settled oldest first.
         opt.settle_gated_step(false);
+        opt.settle_gated_step(true);
         opt.step_gated(&found_inf).unwrap();
         opt.settle_gated_step(true);
         assert_eq!(opt.step_count(), 1);

@@ -30,7 +30,7 @@ pub mod schedule;
 #[cfg(test)]
 mod torch_parity;
 
-pub use adamw::{AdamW, AdamWConfig, ParamGroup};
+pub use adamw::{AdamW, AdamWConfig, GatedUpdates, ParamGroup};
 pub use clip::{DeviceGradNorm, GradNorm, clip_grad_norm, clip_grad_norm_on_device};
 pub use schedule::LrSchedule;
 
