@@ -88,4 +88,35 @@ int sgwam_cuda_graph_replay(void* handle, char* err, size_t err_len) {
 
 void sgwam_cuda_graph_free(void* handle) { delete static_cast<Graph*>(handle); }
 
+// The calling thread's current stream on `device` (a capture's side stream while capturing,
+// else the default stream, whose handle is null), for work queued outside ATen (NCCL).
+void* sgwam_cuda_current_stream(int device) {
+  return c10::cuda::getCurrentCUDAStream(static_cast<c10::DeviceIndex>(device)).stream();
+}
+
+// A marker recorded on the calling thread's current stream of `device`: waiting on it waits
+// for the work queued before it only (a step's copy of its losses, not the step queued
+// after it). Null with the reason in `err` on failure.
+void* sgwam_cuda_event_record(int device, char* err, size_t err_len) {
+  try {
+    auto event = std::make_unique<c10::Event>(c10::DeviceType::CUDA);
+    event->record(c10::cuda::getCurrentCUDAStream(static_cast<c10::DeviceIndex>(device)).unwrap());
+    return event.release();
+  } catch (const std::exception& e) {
+    report(e, err, err_len);
+    return nullptr;
+  }
+}
+
+int sgwam_cuda_event_synchronize(void* handle, char* err, size_t err_len) {
+  try {
+    static_cast<c10::Event*>(handle)->synchronize();
+    return 0;
+  } catch (const std::exception& e) {
+    return report(e, err, err_len);
+  }
+}
+
+void sgwam_cuda_event_free(void* handle) { delete static_cast<c10::Event*>(handle); }
+
 }  // extern "C"

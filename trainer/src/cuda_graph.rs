@@ -49,6 +49,51 @@ impl Drop for CudaGraph {
     }
 }
 
+/// A marker in the current CUDA stream: [`Self::synchronize`] waits for the work queued
+/// before it, and for nothing queued after (a blocking read of a tensor waits for
+/// everything on the stream).
+#[derive(Debug)]
+pub struct CudaEvent {
+    handle: *mut c_void,
+}
+
+impl CudaEvent {
+    /// Records a marker on the calling thread's current stream of CUDA device `device`.
+    pub fn record(device: Device) -> Result<Self, AtenError> {
+        let Device::Cuda(index) = device else {
+            return Err(failure(
+                "cuda_event_record",
+                format!("{device:?} is not a CUDA device"),
+            ));
+        };
+        imp::event_record(index).map(|handle| Self { handle })
+    }
+
+    /// Waits until the work queued before the marker has run.
+    pub fn synchronize(&self) -> Result<(), AtenError> {
+        imp::event_synchronize(self.handle)
+    }
+}
+
+impl Drop for CudaEvent {
+    fn drop(&mut self) {
+        imp::event_free(self.handle);
+    }
+}
+
+// The handles are owned, and c10's events and graphs may be used from any thread.
+unsafe impl Send for CudaEvent {}
+
+/// The calling thread's current stream on `device` as a `cudaStream_t` (a capture's side
+/// stream while capturing; null for the legacy default stream, a CPU device or a build
+/// without CUDA), for work queued outside ATen, such as NCCL's.
+pub fn current_stream(device: Device) -> *mut c_void {
+    match device {
+        Device::Cuda(index) => imp::current_stream(index),
+        _ => std::ptr::null_mut(),
+    }
+}
+
 fn failure(op: &str, message: String) -> AtenError {
     AtenError {
         op: op.into(),
@@ -68,6 +113,14 @@ mod imp {
         fn sgwam_cuda_graph_end(graph: *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         fn sgwam_cuda_graph_replay(graph: *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         fn sgwam_cuda_graph_free(graph: *mut c_void);
+        fn sgwam_cuda_current_stream(device: c_int) -> *mut c_void;
+        fn sgwam_cuda_event_record(device: c_int, err: *mut c_char, err_len: usize) -> *mut c_void;
+        fn sgwam_cuda_event_synchronize(
+            event: *mut c_void,
+            err: *mut c_char,
+            err_len: usize,
+        ) -> c_int;
+        fn sgwam_cuda_event_free(event: *mut c_void);
     }
 
     fn message(err: &[u8]) -> String {
@@ -104,6 +157,34 @@ mod imp {
     pub fn free(handle: *mut c_void) {
         unsafe { sgwam_cuda_graph_free(handle) }
     }
+
+    pub fn current_stream(index: usize) -> *mut c_void {
+        unsafe { sgwam_cuda_current_stream(index as c_int) }
+    }
+
+    pub fn event_record(index: usize) -> Result<*mut c_void, AtenError> {
+        let mut err = vec![0u8; 4096];
+        let handle =
+            unsafe { sgwam_cuda_event_record(index as c_int, err.as_mut_ptr().cast(), err.len()) };
+        if handle.is_null() {
+            return Err(failure("cuda_event_record", message(&err)));
+        }
+        Ok(handle)
+    }
+
+    pub fn event_synchronize(handle: *mut c_void) -> Result<(), AtenError> {
+        let mut err = vec![0u8; 4096];
+        let status =
+            unsafe { sgwam_cuda_event_synchronize(handle, err.as_mut_ptr().cast(), err.len()) };
+        if status != 0 {
+            return Err(failure("cuda_event_synchronize", message(&err)));
+        }
+        Ok(())
+    }
+
+    pub fn event_free(handle: *mut c_void) {
+        unsafe { sgwam_cuda_event_free(handle) }
+    }
 }
 
 #[cfg(not(sgwam_cuda))]
@@ -128,6 +209,23 @@ mod imp {
     }
 
     pub fn free(_: *mut c_void) {}
+
+    pub fn current_stream(_: usize) -> *mut c_void {
+        std::ptr::null_mut()
+    }
+
+    pub fn event_record(_: usize) -> Result<*mut c_void, AtenError> {
+        Err(failure(
+            "cuda_event_record",
+            "this build's libtorch has no CUDA".into(),
+        ))
+    }
+
+    pub fn event_synchronize(_: *mut c_void) -> Result<(), AtenError> {
+        Ok(())
+    }
+
+    pub fn event_free(_: *mut c_void) {}
 }
 
 #[cfg(test)]
@@ -143,6 +241,8 @@ mod tests {
                 .unwrap_err()
                 .to_string();
             assert!(error.contains("not a CUDA device"), "{error}");
+            assert!(CudaEvent::record(Device::Cpu).is_err());
+            assert!(current_stream(Device::Cpu).is_null());
             return;
         }
         let device = Device::Cuda(0);
@@ -155,6 +255,11 @@ mod tests {
         let _ = x.shallow_clone().fill_(5.0);
         graph.replay().unwrap();
         assert_eq!(y.sum(Kind::Float).double_value(&[]), 11.0 * 1024.0);
+        // An event waits for what was queued before it.
+        let z = &y + 1.0;
+        let event = CudaEvent::record(device).unwrap();
+        event.synchronize().unwrap();
+        assert_eq!(z.sum(Kind::Float).double_value(&[]), 12.0 * 1024.0);
         // A read back inside the capture is refused, and the error says so.
         let error = CudaGraph::capture(device, || (&x * 3.0).sum(Kind::Float).f_double_value(&[]));
         assert!(error.is_err());

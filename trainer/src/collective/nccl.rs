@@ -12,10 +12,12 @@
 //!
 //! # Stream order
 //!
-//! tch never changes the current CUDA stream, so every kernel it launches goes to the
-//! device's legacy default stream. The NCCL calls are enqueued on that same stream (the null
-//! stream handle), so they run after the backward kernels that produced the gradients and
-//! before the optimizer kernels that read them, with no host synchronisation in between.
+//! The NCCL calls are enqueued on the calling thread's current stream, the one tch's kernels
+//! go to: the legacy default stream (the null handle) in an eager step, the capture's side
+//! stream while a step is captured as a CUDA graph (`train.cuda_graph`), so the all-reduce
+//! becomes part of the graph. Either way they run after the backward kernels that produced
+//! the gradients and before the optimizer kernels that read them, with no host
+//! synchronisation in between.
 //!
 //! # Not yet
 //!
@@ -225,9 +227,10 @@ impl GradientSync for NcclCollective {
     fn all_reduce_mean(&mut self, tensors: &[Tensor]) -> anyhow::Result<()> {
         self.for_each_bucket(tensors, "all-reduce", |this, flat, dtype, count| {
             let pointer = flat.data_ptr();
+            let stream = crate::cuda_graph::current_stream(this.device).cast();
             // SAFETY: `flat` is a contiguous CUDA buffer of `count` elements of `dtype` on the
             // communicator's device, alive until the call returns; in-place is allowed. The
-            // null stream is the legacy default stream tch's kernels use (module docs).
+            // stream is the one tch's kernels are queued on (module docs).
             unsafe {
                 cudarc::nccl::result::all_reduce(
                     pointer as *const c_void,
@@ -236,7 +239,7 @@ impl GradientSync for NcclCollective {
                     dtype,
                     nccl::ncclRedOp_t::ncclAvg,
                     this.comm,
-                    std::ptr::null_mut(),
+                    stream,
                 )
             }
             .map(|_| ())
@@ -247,6 +250,7 @@ impl GradientSync for NcclCollective {
     fn broadcast_from_root(&mut self, tensors: &[Tensor]) -> anyhow::Result<()> {
         self.for_each_bucket(tensors, "broadcast", |this, flat, dtype, count| {
             let pointer = flat.data_ptr();
+            let stream = crate::cuda_graph::current_stream(this.device).cast();
             // SAFETY: as in `all_reduce_mean`.
             unsafe {
                 cudarc::nccl::result::broadcast(
@@ -256,7 +260,7 @@ impl GradientSync for NcclCollective {
                     dtype,
                     0,
                     this.comm,
-                    std::ptr::null_mut(),
+                    stream,
                 )
             }
             .map(|_| ())
