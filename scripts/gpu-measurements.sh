@@ -15,6 +15,11 @@
 #            chunk and 64-token chunks, each UT transform, the fused chunk, and the transform
 #            alone, then at the ladder's small model's shape; then one Gated DeltaNet layer
 #            whole and stage by stage (sgwam-trainer gdn-bench)
+#   graph    the training step captured as a CUDA graph (train.cuda_graph) against the eager
+#            step, batch GRAPH_BATCH (16), bf16: eager twice and captured once over the same
+#            GRAPH_STEPS (50) steps after the same seed, then the step times and the largest
+#            loss differences (bench/compare_losses.py): the graph's against the eager
+#            step's own run-to-run noise
 #   small    the ladder's small SG-WAM step (bench/ladder-small-gpu.sh), and from
 #            BASELINE_BIN too
 #   ladder   a rung of the replication ladder (scripts/gpu-ladder.sh, configured by its own
@@ -172,6 +177,27 @@ if [[ $stages == *,bench,* ]]; then
   fi
   tail -n 30 "$out"/*.txt
   pack bench
+fi
+
+if [[ $stages == *,graph,* ]]; then
+  out=$work/graph
+  mkdir -p "$out"
+  env_info >"$out/env.txt" 2>&1
+  # Sequences padded to 64 tokens, so a few shapes cover every batch (each its own graph).
+  for run in eager eager_again graph; do
+    graph=false
+    [ "$run" = graph ] && graph=true
+    log "graph: $run"
+    timeout "$(within 150)" "$bin/sgwam-trainer" bench --device cuda --precision bf16 \
+      --batch "${GRAPH_BATCH:-16}" --warmup 8 --steps "${GRAPH_STEPS:-50}" --checkpointing off \
+      --set train.pad_tokens_to_multiple=64 --set "train.cuda_graph=$graph" \
+      --json-out "$out/$run.jsonl" >"$out/$run.txt" 2>&1
+    echo "rc=$?" >>"$out/$run.txt"
+    pack graph
+  done
+  python3 bench/compare_losses.py "$out/eager.jsonl" "$out/eager_again.jsonl" "$out/graph.jsonl" \
+    | tee "$out/summary.txt"
+  pack graph
 fi
 
 if [[ $stages == *,ladder,* ]]; then

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::adamw::AdamWConfig;
+use crate::adamw::{AdamWConfig, AdamWImplementation};
 use crate::data::{AugmentationConfig, Normalization};
 use crate::error::ConfigError;
 use crate::model::SgWamConfig;
@@ -106,6 +106,16 @@ pub struct LoopConfig {
     pub pad_tokens_to_multiple: usize,
     /// Which activations the online forward keeps for the backward pass.
     pub activation_checkpointing: ActivationCheckpointing,
+    /// On a CUDA device, capture the whole SG-WAM step (both forward passes, backward,
+    /// clipping, AdamW, the EMA update) as a CUDA graph the second time each batch shape
+    /// comes, and replay it from then on: one launch a step instead of thousands. The step
+    /// then decides on the device whether to skip a non-finite step, and its losses are read
+    /// a step late (a run asked to stop ends after the step in flight). Needs the fused
+    /// AdamW (`optim.adamw.implementation` `auto` or `fused`); a CPU refuses it.
+    pub cuda_graph: bool,
+    /// How many batch shapes get a graph of their own (each keeps its activations' memory);
+    /// later shapes run eagerly. `pad_tokens_to_multiple` keeps the shapes few.
+    pub cuda_graph_max_shapes: usize,
 }
 
 /// How the policy computes.
@@ -158,6 +168,8 @@ impl Default for LoopConfig {
             preprocess_on_device: true,
             pad_tokens_to_multiple: 1,
             activation_checkpointing: ActivationCheckpointing::Off,
+            cuda_graph: false,
+            cuda_graph_max_shapes: 4,
         }
     }
 }
@@ -339,6 +351,7 @@ impl TrainConfig {
                 "must be at least 1 (1 pads to the longest sequence only)".into(),
             ));
         }
+        self.check_cuda_graph()?;
         if self.train.total_steps == 0 {
             return Err(invalid("train.total_steps", "must be at least 1".into()));
         }
@@ -402,6 +415,37 @@ impl TrainConfig {
         self.schedule().validate()?;
         Ok(())
     }
+
+    /// What `train.cuda_graph` needs of the rest of the config (the device is checked where
+    /// it is known, when the trainer starts).
+    fn check_cuda_graph(&self) -> Result<(), ConfigError> {
+        if !self.train.cuda_graph {
+            return Ok(());
+        }
+        if self.model.kind.is_baseline() {
+            return Err(ConfigError::invalid(
+                "train.cuda_graph",
+                format!(
+                    "captures SG-WAM's step; the {} baseline trains eagerly",
+                    self.model.kind.name()
+                ),
+            ));
+        }
+        if self.optim.adamw.implementation == AdamWImplementation::PerParameter {
+            return Err(ConfigError::invalid(
+                "optim.adamw.implementation",
+                "train.cuda_graph needs the fused AdamW (auto or fused): its step reads the \
+                 learning rate and the skip flag from the device",
+            ));
+        }
+        if self.train.cuda_graph_max_shapes == 0 {
+            return Err(ConfigError::invalid(
+                "train.cuda_graph_max_shapes",
+                "must be at least 1 with train.cuda_graph",
+            ));
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -438,6 +482,33 @@ mod tests {
         assert!(checked.len() >= 5, "{checked:?}");
         let ladder = with_cache(&examples.join("ladder/sgwam_small.yaml"));
         assert_eq!(ladder.model.action_expert.flow_samples, 16);
+    }
+
+    #[test]
+    fn a_captured_step_needs_sg_wam_and_the_fused_optimizer() {
+        let set = |pairs: &[(&str, &str)]| {
+            let pairs: Vec<(String, String)> = pairs
+                .iter()
+                .map(|(p, v)| (p.to_string(), v.to_string()))
+                .collect();
+            TrainConfig::demo().with_overrides(&pairs)
+        };
+        let on = ("train.cuda_graph", "true");
+        assert!(set(&[on]).unwrap().train.cuda_graph);
+        let err = set(&[on, ("optim.adamw.implementation", "per_parameter")]).unwrap_err();
+        assert!(
+            err.to_string().contains("optim.adamw.implementation"),
+            "{err}"
+        );
+        let err = set(&[on, ("model.kind", "pixel_resnet")]).unwrap_err();
+        assert!(err.to_string().contains("train.cuda_graph"), "{err}");
+        let err = set(&[on, ("train.cuda_graph_max_shapes", "0")]).unwrap_err();
+        assert!(
+            err.to_string().contains("train.cuda_graph_max_shapes"),
+            "{err}"
+        );
+        // Off, the other settings are free.
+        set(&[("optim.adamw.implementation", "per_parameter")]).unwrap();
     }
 
     #[test]

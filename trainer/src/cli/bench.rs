@@ -31,7 +31,7 @@ use sgwam_trainer::train::config::{ActivationCheckpointing, DataConfig, Precisio
 use sgwam_trainer::train::flops::step_flops;
 use sgwam_trainer::train::phases::{BETWEEN_STEPS, PHASES, PhaseTimer, synchronize};
 use sgwam_trainer::train::trainer::default_source;
-use sgwam_trainer::train::{SingleProcess, TrainConfig, Trainer};
+use sgwam_trainer::train::{SingleProcess, StepExecution, TrainConfig, Trainer};
 
 use super::parse_device;
 
@@ -197,21 +197,36 @@ fn measure(
     let memory_used = device_memory_used(device);
     let allocator = allocator_stats(device, false);
 
-    trainer.phases = Some(PhaseTimer::new(device));
-    for _ in 0..args.steps {
-        trainer.train_step()?;
-    }
-    let phases = trainer.phases.take().expect("set above").means();
-    let syncs = count_host_syncs(&mut trainer, device)?;
+    // A step decided on the device (train.cuda_graph) has no phases to time: timing them
+    // would synchronise inside it. Its model step is the whole step.
+    let host_step = trainer.step_execution() == StepExecution::Host;
+    let (phases, syncs, ema_graph) = if host_step {
+        trainer.phases = Some(PhaseTimer::new(device));
+        for _ in 0..args.steps {
+            trainer.train_step()?;
+        }
+        let phases = trainer.phases.take().expect("set above").means();
+        let syncs = count_host_syncs(&mut trainer, device)?;
+        (
+            phases,
+            syncs,
+            ema_forward_graph(&mut trainer, device, args.steps)?,
+        )
+    } else {
+        Default::default()
+    };
     let work = count_step_work(&mut trainer, device)?;
-    let ema_graph = ema_forward_graph(&mut trainer, device, args.steps)?;
     let shape = trainer.last_batch_shape.context("no step ran")?;
     let flops = step_flops(&config.model, shape)?;
-    let model_s: f64 = phases
-        .iter()
-        .filter(|(name, _)| **name != "data")
-        .map(|(_, s)| s)
-        .sum();
+    let model_s: f64 = if host_step {
+        phases
+            .iter()
+            .filter(|(name, _)| **name != "data")
+            .map(|(_, s)| s)
+            .sum()
+    } else {
+        step_s
+    };
     let achieved = flops.step() / model_s;
     let gdn = gated_delta_net_time(
         &config,
@@ -243,6 +258,8 @@ fn measure(
         "matmul_ceiling_tflops": matmul_ceiling_tflops,
         "mfu_of_matmul_ceiling": achieved / (matmul_ceiling_tflops * 1e12),
         "activation_checkpointing": config.train.activation_checkpointing,
+        "cuda_graph": config.train.cuda_graph,
+        "captured_shapes": trainer.captured_shapes(),
         "prefetch_batches": config.train.prefetch_batches,
         "device_memory_used_bytes": memory_used,
         "allocator": allocator,
@@ -477,6 +494,8 @@ fn ema_forward_graph(
     let Policy::SgWam(policy) = &trainer.policy else {
         return Ok(None);
     };
+    // Every input on the device, so the capture reads buffers rather than host memory.
+    let batch = batch.static_copy(device);
     let pass = || tch::no_grad(|| policy.ema_targets(&batch));
     let Some(eager) = pass()? else {
         return Ok(None);
@@ -510,9 +529,8 @@ fn ema_forward_graph(
 /// captured once, then the whole step with the skip decided on the device (gated AdamW and
 /// EMA) the same way: whether that work can be captured, what its replay saves of the host's
 /// launch cost, and whether the half's replay computes the eager pass's loss and gradient norm
-/// (each run after the same seed, so with the same flow-matching draws; the eager pass is
-/// also repeated after it, which must give the same loss for the comparison to mean
-/// anything). Off CUDA only the eager figures, and one eager gated step where the optimizer
+/// (all with the same flow-matching draws, made once; the eager pass is also repeated after
+/// it, which must give the same loss for the comparison to mean anything). Off CUDA only the eager figures, and one eager gated step where the optimizer
 /// is the fused one; None for a baseline.
 fn model_step_graph(
     trainer: &mut Trainer,
@@ -535,6 +553,11 @@ fn model_step_graph(
     let Policy::SgWam(policy) = &*policy else {
         return Ok(None);
     };
+    // The flow-matching draws made once and every input on the device: a capture reads
+    // buffers, never host memory, and every pass below computes the same function.
+    let mut batch = batch;
+    batch.flow_draws = Some(policy.draw_flow(&batch));
+    let batch = batch.static_copy(device);
     // The flat buffers the passes accumulate into (the warm-up steps made them), read after each.
     let grads = optimizer.gradients()?;
     let mut pass = || model_half(policy, optimizer, &batch, mode);
@@ -635,20 +658,13 @@ fn model_half(
     batch: &sgwam_trainer::sgwam::policy::TrainingBatch,
     mode: ActivationCheckpointing,
 ) -> anyhow::Result<Tensor> {
-    use sgwam_trainer::qwen3_5::checkpointing::Recompute;
-
-    optimizer.zero_grad();
-    let targets = tch::no_grad(|| policy.ema_targets(batch))?;
-    let mut recompute = Recompute::new();
-    let losses = policy.losses_checkpointed(batch, targets.as_ref(), mode, Some(&mut recompute))?;
-    recompute.backward(&losses.total);
+    let losses = sgwam_trainer::train::device_step::model_half(policy, optimizer, batch, mode)?;
     Ok(losses.total.detach())
 }
 
-/// [`model_half`], then clipping, the skip flag (a non-finite loss or gradient norm), AdamW
-/// and the EMA update gated on it: a training step that never reads the device, at the
-/// rates [`sgwam_trainer::optim::AdamW::write_gated_lrs`] last wrote. Returns the flag
-/// (float32, 1 = skipped).
+/// The whole step decided on the device ([`sgwam_trainer::train::device_step`]) on one
+/// process, at the rates [`sgwam_trainer::optim::AdamW::write_gated_lrs`] last wrote.
+/// Returns the skip flag (float64, 1 = skipped).
 fn whole_step(
     policy: &sgwam_trainer::sgwam::policy::SgWamPolicy,
     optimizer: &mut sgwam_trainer::optim::AdamW,
@@ -656,20 +672,18 @@ fn whole_step(
     mode: ActivationCheckpointing,
     clip_norm: f64,
 ) -> anyhow::Result<Tensor> {
-    use sgwam_trainer::optim::clip_grad_norm_on_device;
+    use sgwam_trainer::train::SingleProcess;
+    use sgwam_trainer::train::device_step::device_step;
 
-    let total = model_half(policy, optimizer, batch, mode)?;
-    let clip = clip_grad_norm_on_device(optimizer.params(), clip_norm)?
-        .context("the step has no gradients")?;
-    let found_inf = total
-        .isfinite()
-        .logical_and(&clip.total.isfinite())
-        .logical_not()
-        .to_kind(tch::Kind::Float)
-        .reshape([] as [i64; 0]);
-    optimizer.step_gated(&found_inf)?;
-    policy.update_ema_gated(&found_inf)?;
-    Ok(found_inf)
+    let step = device_step(
+        policy,
+        optimizer,
+        &mut SingleProcess,
+        batch,
+        mode,
+        clip_norm,
+    )?;
+    Ok(step.values.get(-1))
 }
 
 fn print_table(line: &serde_json::Value) {

@@ -2,6 +2,7 @@
 //! synchronisation, and a self-contained generated data source.
 
 pub mod config;
+pub mod device_step;
 pub mod flops;
 pub mod generated;
 pub mod grad_sync;
@@ -17,7 +18,8 @@ pub use config::{Precision, TrainConfig};
 pub use grad_sync::{GradientSync, SingleProcess};
 pub use metrics::{JsonlSink, MemorySink, MetricsSink, StepMetrics};
 pub use trainer::{
-    NoHooks, RunHooks, RunOutcome, SampleSource, StepControl, Trainer, TrainerState,
+    LaunchedStep, NoHooks, RunHooks, RunOutcome, SampleSource, StepControl, StepExecution, Trainer,
+    TrainerState,
 };
 #[cfg(test)]
 mod tests;

@@ -736,3 +736,162 @@ fn a_checkpoint_maps_its_outputs_to_actions_without_the_training_store() {
     assert_eq!(without, with_store);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Stops the run after step `at`.
+struct StopAt(u64);
+
+impl super::RunHooks for StopAt {
+    fn on_step(&mut self, metrics: &super::StepMetrics) -> super::StepControl {
+        if metrics.step == self.at() {
+            super::StepControl::Stop
+        } else {
+            super::StepControl::Continue
+        }
+    }
+}
+
+impl StopAt {
+    fn at(&self) -> u64 {
+        self.0
+    }
+}
+
+#[test]
+fn the_step_decided_on_the_device_trains_as_the_host_step_and_resumes_exactly() {
+    use super::StepExecution;
+    use super::trainer::RunOutcome;
+    use sgwam_config::adamw::AdamWImplementation;
+
+    let mut config = small_config(6);
+    config.optim.adamw.implementation = AdamWImplementation::Fused;
+    config.train.checkpoint_every = 3;
+    // Step 2 overflows (counted from the run's first step, so not after a resume).
+    let trainer_with = |execution: StepExecution, overflow: Vec<u64>| {
+        let source = OverflowAt {
+            inner: default_source(&config, 0, 1).unwrap(),
+            steps: overflow,
+            served: 0,
+        };
+        let mut trainer = Trainer::with_parts(
+            config.clone(),
+            Device::Cpu,
+            Box::new(source),
+            Box::new(SingleProcess),
+        )
+        .unwrap();
+        trainer.set_step_execution(execution).unwrap();
+        trainer
+    };
+    let trainer = |execution: StepExecution| trainer_with(execution, vec![2]);
+    let run = |execution: StepExecution, root: &PathBuf| {
+        let mut trainer = trainer(execution);
+        let mut sink = MemorySink::default();
+        let root = CheckpointRoot::local(root);
+        let outcome = trainer.run(&mut sink, Some(&root), &mut super::NoHooks);
+        assert_eq!(outcome.unwrap(), RunOutcome::Completed);
+        (trainer, sink.records)
+    };
+    let (host_root, device_root) = (scratch("host-step"), scratch("device-step"));
+    let (host, host_records) = run(StepExecution::Host, &host_root);
+    let (device, device_records) = run(StepExecution::Device, &device_root);
+
+    // Step by step the same losses, the same skipped step, the same rates.
+    assert_eq!(host_records.len(), 6);
+    assert_eq!(device_records.len(), 6);
+    for (a, b) in host_records.iter().zip(&device_records) {
+        assert_eq!(
+            (a.step, a.skipped, a.skipped_steps),
+            (b.step, b.skipped, b.skipped_steps)
+        );
+        assert_eq!(a.lr, b.lr);
+        if a.skipped {
+            assert!(!b.loss_total.is_finite(), "step {}: {b:?}", b.step);
+            continue;
+        }
+        // The gated kernel reads its rate as float32: rounding that this small model's
+        // clipped, chaotic first steps grow from 0 (step 1) to about 1e-4 by step 6.
+        let relative = (a.loss_total - b.loss_total).abs() / a.loss_total.abs();
+        let tolerance = if a.step == 1 { 0.0 } else { 1e-3 };
+        assert!(
+            relative <= tolerance,
+            "step {}: {a:?} against {b:?}",
+            a.step
+        );
+    }
+    assert!(host_records[1].skipped, "step 2 overflows");
+    assert_eq!(host.optimizer.step_count(), 5);
+    assert_eq!(device.optimizer.step_count(), 5);
+    // And the same state, to that rounding.
+    let (expected, actual) = (all_state(&host), all_state(&device));
+    assert_eq!(expected.len(), actual.len());
+    for (name, tensor) in &expected {
+        let diff = (tensor.to_kind(tch::Kind::Double) - actual[name].to_kind(tch::Kind::Double))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(diff < 1e-3, "{name} differs by {diff}");
+    }
+    // The step the device skipped changed nothing at all: parameters, EMA, moments, counts.
+    let mut stepped = trainer(StepExecution::Device);
+    stepped.train_step().unwrap();
+    let before = all_state(&stepped);
+    assert!(stepped.train_step().unwrap().skipped);
+    let after = all_state(&stepped);
+    for (name, tensor) in &before {
+        assert!(
+            tensor.equal(&after[name]),
+            "{name} changed on a skipped step"
+        );
+    }
+    assert_eq!(stepped.optimizer.step_count(), 1);
+
+    // The checkpoint at step 3 holds the state after step 3, not after the step queued
+    // behind it: resumed there, the device run ends where the straight one did.
+    let at_three = device_root.join(crate::checkpoint::step_dir_name(3));
+    let mut resumed = trainer_with(StepExecution::Device, vec![]);
+    resumed
+        .resume(&read_checkpoint(&at_three).unwrap())
+        .unwrap();
+    assert_eq!(resumed.step(), 3);
+    resumed
+        .run(&mut MemorySink::default(), None, &mut super::NoHooks)
+        .unwrap();
+    let (straight, resumed) = (all_state(&device), all_state(&resumed));
+    for (name, tensor) in &straight {
+        assert!(tensor.equal(&resumed[name]), "{name} differs after resume");
+    }
+
+    // Asked to stop after step 4, the host stops there and the device after the step in
+    // flight.
+    for (execution, stopped) in [(StepExecution::Host, 4), (StepExecution::Device, 5)] {
+        let mut trainer = trainer(execution);
+        let mut sink = MemorySink::default();
+        let outcome = trainer.run(&mut sink, None, &mut StopAt(4)).unwrap();
+        assert_eq!(outcome, RunOutcome::Stopped { step: stopped });
+        assert_eq!(sink.records.len() as u64, stopped);
+        assert_eq!(trainer.state().optimizer_steps, stopped - 1);
+    }
+    let _ = std::fs::remove_dir_all(&host_root);
+    let _ = std::fs::remove_dir_all(&device_root);
+}
+
+#[test]
+fn a_captured_step_is_refused_off_cuda_and_a_device_step_needs_the_fused_optimizer() {
+    use super::StepExecution;
+    let mut config = small_config(2);
+    config.train.cuda_graph = true;
+    let err = Trainer::new(config.clone(), Device::Cpu)
+        .err()
+        .expect("no CUDA graph on a CPU")
+        .to_string();
+    assert!(err.contains("train.cuda_graph"), "{err}");
+    config.train.cuda_graph = false;
+    let mut trainer = Trainer::new(config, Device::Cpu).unwrap();
+    // On a CPU `auto` is the per-parameter AdamW.
+    let err = trainer
+        .set_step_execution(StepExecution::Device)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("optim.adamw.implementation"), "{err}");
+    assert_eq!(trainer.step_execution(), StepExecution::Host);
+}

@@ -9,9 +9,10 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use serde::{Deserialize, Serialize};
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 use super::config::{DataConfig, DynamicsTokenGroup, Precision, TrainConfig};
+use super::device_step::{PendingValues, StepGraphs, ValuesLayout, device_step, pack_values};
 use super::flops::BatchShape;
 use super::generated::{GeneratedSource, GeneratedSourceConfig};
 use super::grad_sync::{GradientSync, SingleProcess};
@@ -22,9 +23,8 @@ use super::prefetch::DataPipeline;
 use super::store_source::StoreSource;
 use crate::baselines::{BaselineBatchBuilder, BaselinePolicy, PolicyKind};
 use crate::checkpoint::{Checkpoint, CheckpointRoot};
-use crate::optim::{
-    AdamW, DeviceGradNorm, GradNorm, LrSchedule, ParamGroup, clip_grad_norm_on_device,
-};
+use crate::optim::adamw::AdamWImplementation;
+use crate::optim::{AdamW, GradNorm, LrSchedule, ParamGroup, clip_grad_norm_on_device};
 use crate::preprocess::{ImageProcessorConfig, PixelStage, QwenTokenizer, bpe, smart_resize};
 use crate::qwen3_5::Qwen3_5Config;
 use crate::qwen3_5::checkpointing::Recompute;
@@ -32,7 +32,7 @@ use crate::qwen3_5::layout::LayoutSpec;
 use crate::sgwam::batch::{BatchBuilder, TrainingSample};
 use crate::sgwam::config::TokenizerConfig;
 use crate::sgwam::policy::{ACTION_EXPERT, DYNAMICS_TOKENS, VLM};
-use crate::sgwam::{Losses, SgWamPolicy};
+use crate::sgwam::{Losses, SgWamPolicy, TrainingBatch};
 
 /// Checkpoint file names.
 pub const ONLINE_FILE: &str = "online.safetensors";
@@ -160,6 +160,47 @@ pub struct Trainer {
     trained_tokenizer: Option<String>,
     /// The data's normaliser, which every checkpoint keeps.
     normalizer: Option<sgwam_dataset::Normalizer>,
+    /// Where a step's skip is decided and when its values are read.
+    execution: StepExecution,
+    /// The step's CUDA graphs, with `train.cuda_graph`.
+    graphs: Option<StepGraphs>,
+    /// When the last step was finished (for its throughput).
+    last_finished: Option<Instant>,
+}
+
+/// Where a step decides to skip a non-finite update, and so when its values are read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepExecution {
+    /// The host reads the losses and the gradient norm at the step's end and skips the
+    /// optimizer and EMA updates itself (any policy, any optimizer).
+    Host,
+    /// The device decides ([`super::device_step`]), and the values are read when the step is
+    /// finished: [`Trainer::run`] finishes each step after queuing the next. SG-WAM with the
+    /// fused AdamW.
+    Device,
+    /// [`Self::Device`], each batch shape's step captured as a CUDA graph and replayed
+    /// (`train.cuda_graph`).
+    Graph,
+}
+
+/// A step queued on the device whose values are not read yet.
+pub struct LaunchedStep {
+    /// Its number (1-based, as [`StepMetrics::step`]).
+    step: u64,
+    samples: usize,
+    started: Instant,
+    /// How long queuing it took (the whole step where the device runs in the host's time,
+    /// as a CPU does).
+    queuing: std::time::Duration,
+    lr: BTreeMap<String, f64>,
+    values: LaunchedValues,
+}
+
+enum LaunchedValues {
+    /// Read at the step's end, the skip already applied.
+    Read { values: StepValues, skipped: bool },
+    /// On their way to the host; found_inf says whether the device skipped the step.
+    Pending(PendingValues),
 }
 
 impl Trainer {
@@ -222,6 +263,9 @@ impl Trainer {
             sync,
         );
         trainer.trained_tokenizer = trained_tokenizer;
+        if trainer.config.train.cuda_graph {
+            trainer.set_step_execution(StepExecution::Graph)?;
+        }
         Ok(trainer)
     }
 
@@ -286,7 +330,53 @@ impl Trainer {
             last_batch_shape: None,
             trained_tokenizer: None,
             normalizer,
+            execution: StepExecution::Host,
+            graphs: None,
+            last_finished: None,
         }
+    }
+
+    /// How steps run: [`StepExecution::Graph`] is `train.cuda_graph`, which needs a CUDA
+    /// device; [`StepExecution::Device`] needs an SG-WAM policy and the fused AdamW on the
+    /// parameters' device (a CPU runs it with `optim.adamw.implementation: fused`).
+    pub fn set_step_execution(&mut self, execution: StepExecution) -> anyhow::Result<()> {
+        if execution != StepExecution::Host {
+            let Policy::SgWam(policy) = &self.policy else {
+                bail!("a step decided on the device is SG-WAM's; a baseline trains on the host");
+            };
+            let device = policy.vs.device();
+            if execution == StepExecution::Graph && !device.is_cuda() {
+                bail!(
+                    "train.cuda_graph captures the step on a CUDA device; this run trains on \
+                     {device:?} (set train.cuda_graph: false)"
+                );
+            }
+            let implementation = self.config.optim.adamw.implementation;
+            if implementation.resolve(device.is_cuda()) != AdamWImplementation::Fused {
+                bail!(
+                    "a step decided on the device needs the fused AdamW on {device:?}: set \
+                     optim.adamw.implementation: fused"
+                );
+            }
+        }
+        self.graphs = match execution {
+            StepExecution::Graph => Some(StepGraphs::new(
+                self.policy.expect_sgwam().vs.device(),
+                self.config.train.cuda_graph_max_shapes,
+            )),
+            _ => None,
+        };
+        self.execution = execution;
+        Ok(())
+    }
+
+    pub fn step_execution(&self) -> StepExecution {
+        self.execution
+    }
+
+    /// How many batch shapes have a captured step.
+    pub fn captured_shapes(&self) -> usize {
+        self.graphs.as_ref().map_or(0, StepGraphs::len)
     }
 
     /// The next batch of the data pipeline, on the training device, outside any step (for
@@ -300,8 +390,17 @@ impl Trainer {
         self.step
     }
 
-    /// One step of the loop; returns its metrics.
+    /// One step of the loop, finished; returns its metrics.
     pub fn train_step(&mut self) -> anyhow::Result<StepMetrics> {
+        let launched = self.launch_step()?;
+        self.finish_step(launched)
+    }
+
+    /// Queues the next step. With [`StepExecution::Host`] it has run when this returns;
+    /// otherwise its values are read by [`Self::finish_step`], which must come before the
+    /// next launch but may come after the launch of the step after it only in
+    /// [`Self::run`]'s order.
+    pub fn launch_step(&mut self) -> anyhow::Result<LaunchedStep> {
         let started = Instant::now();
         tch::manual_seed(step_seed(
             self.config.train.seed,
@@ -314,21 +413,41 @@ impl Trainer {
         let (batch, samples) = self.data.next_batch()?;
         self.optimizer
             .set_lr_factor(self.schedule.lr_factor(self.step))?;
-        self.optimizer.zero_grad();
-        let losses = self.forward_backward(&batch)?;
-        let grads = self.optimizer.gradients()?;
-        self.sync.all_reduce_mean(&grads)?;
-        self.mark("all_reduce");
-        let clip =
-            clip_grad_norm_on_device(self.optimizer.params(), self.config.optim.grad_clip_norm)?;
-        let read = read_step_values(&losses, clip.as_ref())?;
+        let lr = self.optimizer.group_lrs().into_iter().collect();
+        let values = match self.execution {
+            StepExecution::Host => self.host_step(&batch)?,
+            StepExecution::Device | StepExecution::Graph => self.queue_device_step(batch)?,
+        };
+        self.step += 1;
+        Ok(LaunchedStep {
+            step: self.step,
+            samples,
+            started,
+            queuing: started.elapsed(),
+            lr,
+            values,
+        })
+    }
+
+    /// Waits for a launched step's values, settles the optimizer's counts where the device
+    /// decided the skip, and returns the step's metrics.
+    pub fn finish_step(&mut self, launched: LaunchedStep) -> anyhow::Result<StepMetrics> {
+        let (read, skipped) = match launched.values {
+            LaunchedValues::Read { values, skipped } => (values, skipped),
+            LaunchedValues::Pending(pending) => {
+                let layout = pending.layout;
+                let raw = pending.wait()?;
+                let (values, found_inf) = unpack_values(&raw, layout);
+                let skipped = found_inf.is_some_and(|flag| flag > 0.5);
+                self.optimizer.settle_gated_step(skipped);
+                (values, skipped)
+            }
+        };
         let (loss_total, grad_norm) = (read.losses.total, read.grad_norm);
-        let skipped = !(loss_total.is_finite() && grad_norm.is_finite());
         if skipped {
             self.skipped_steps += 1;
-            self.optimizer.zero_grad();
             tracing::warn!(
-                step = self.step,
+                step = launched.step,
                 loss_total,
                 grad_norm = grad_norm.total_norm,
                 "skipped a non-finite step"
@@ -340,6 +459,47 @@ impl Trainer {
                     self.config.train.max_nonfinite_steps
                 );
             }
+        }
+        // Pipelined steps overlap: each is charged the time since the one before finished,
+        // or the time it took to queue where that was longer.
+        let now = Instant::now();
+        let since = match self.last_finished {
+            Some(last) if last > launched.started => last,
+            _ => launched.started,
+        };
+        self.last_finished = Some(now);
+        let seconds = (now - since).max(launched.queuing).as_secs_f64();
+        let metrics = StepMetrics {
+            step: launched.step,
+            loss_act: read.losses.act,
+            loss_geo: read.losses.geo,
+            loss_pred: read.losses.pred,
+            loss_total,
+            grad_norm: grad_norm.total_norm,
+            lr: launched.lr,
+            samples_per_sec: launched.samples as f64 / seconds,
+            skipped_steps: self.skipped_steps,
+            skipped,
+        };
+        self.last_metrics = Some(metrics.clone());
+        Ok(metrics)
+    }
+
+    /// The eager step with the host's skip: forward, backward, all-reduce, clip, read,
+    /// then AdamW and the EMA update unless the loss or the norm is not finite.
+    fn host_step(&mut self, batch: &ModelBatch) -> anyhow::Result<LaunchedValues> {
+        self.optimizer.zero_grad();
+        let losses = self.forward_backward(batch)?;
+        let grads = self.optimizer.gradients()?;
+        self.sync.all_reduce_mean(&grads)?;
+        self.mark("all_reduce");
+        let clip =
+            clip_grad_norm_on_device(self.optimizer.params(), self.config.optim.grad_clip_norm)?;
+        let (packed, layout) = pack_values(&losses, clip.as_ref(), None);
+        let (values, _) = unpack_values(&Vec::<f64>::try_from(&packed)?, layout);
+        let skipped = !(values.losses.total.is_finite() && values.grad_norm.total_norm.is_finite());
+        if skipped {
+            self.optimizer.zero_grad();
         } else {
             self.optimizer.step()?;
             self.mark("optimizer");
@@ -348,25 +508,43 @@ impl Trainer {
             }
         }
         self.mark("ema_update");
-        self.step += 1;
-        let metrics = StepMetrics {
-            step: self.step,
-            loss_act: read.losses.act,
-            loss_geo: read.losses.geo,
-            loss_pred: read.losses.pred,
-            loss_total,
-            grad_norm: grad_norm.total_norm,
-            lr: self
-                .optimizer
-                .group_lrs()
-                .into_iter()
-                .collect::<BTreeMap<_, _>>(),
-            samples_per_sec: samples as f64 / started.elapsed().as_secs_f64(),
-            skipped_steps: self.skipped_steps,
-            skipped,
+        Ok(LaunchedValues::Read { values, skipped })
+    }
+
+    /// Queues SG-WAM's step with the skip decided on the device (replayed from its graph
+    /// under [`StepExecution::Graph`]) and the copy of its values to the host.
+    fn queue_device_step(&mut self, batch: ModelBatch) -> anyhow::Result<LaunchedValues> {
+        let (Policy::SgWam(policy), ModelBatch::SgWam(mut batch)) = (&self.policy, batch) else {
+            bail!("a step decided on the device needs an SG-WAM policy and batch");
         };
-        self.last_metrics = Some(metrics.clone());
-        Ok(metrics)
+        self.last_batch_shape = Some(batch_shape(&batch));
+        // Drawn before the step: a replayed graph reads its inputs and uploads nothing.
+        batch.flow_draws = Some(policy.draw_flow(&batch));
+        self.optimizer.write_gated_lrs()?;
+        let mode = self.config.train.activation_checkpointing;
+        let clip = self.config.optim.grad_clip_norm;
+        let step = match &mut self.graphs {
+            Some(graphs) => graphs.step(
+                policy,
+                &mut self.optimizer,
+                self.sync.as_mut(),
+                &batch,
+                mode,
+                clip,
+            )?,
+            None => device_step(
+                policy,
+                &mut self.optimizer,
+                self.sync.as_mut(),
+                &batch,
+                mode,
+                clip,
+            )?,
+        };
+        Ok(LaunchedValues::Pending(PendingValues::start(
+            &step.values,
+            step.layout,
+        )?))
     }
 
     /// The losses of `batch` with their gradients accumulated: for SG-WAM the EMA target
@@ -391,17 +569,7 @@ impl Trainer {
             }
             _ => bail!("the data pipeline built a batch for another policy kind"),
         };
-        self.last_batch_shape = Some(BatchShape {
-            batch: batch.actions.size()[0],
-            sequence: batch.current.input_ids.size()[1],
-            patches_per_image: batch
-                .current
-                .image_grid_thw
-                .first()
-                .map_or(0, |[t, h, w]| t * h * w),
-            images_per_sample: (batch.current.image_grid_thw.len() as i64)
-                / batch.actions.size()[0].max(1),
-        });
+        self.last_batch_shape = Some(batch_shape(batch));
         mark(&mut self.phases, "data");
         let targets = policy.ema_targets(batch)?;
         mark(&mut self.phases, "ema_forward");
@@ -423,40 +591,94 @@ impl Trainer {
     /// checkpoint every `checkpoint_every` steps and at the end when `checkpoint_root` is
     /// given (rank 0 only). The sink is flushed at every checkpoint, so the metrics of the
     /// steps a checkpoint holds are stored with it.
+    ///
+    /// Where the device decides the skip ([`StepExecution::Device`], `Graph`), each step is
+    /// finished after the next one is queued, so the host reads nothing while the device
+    /// could run: the metrics and hooks see a step once its successor is on its way. A step
+    /// a checkpoint is due at, and the last, are finished before anything is queued after
+    /// them. A run asked to stop ends after the step in flight, one step later than asked.
     pub fn run(
         &mut self,
         sink: &mut dyn MetricsSink,
         checkpoint_root: Option<&CheckpointRoot>,
         hooks: &mut dyn RunHooks,
     ) -> anyhow::Result<RunOutcome> {
-        let every = self.config.train.checkpoint_every;
-        while self.step < self.config.train.total_steps {
-            let span = tracing::info_span!("step", step = self.step + 1);
-            let _entered = span.enter();
-            let metrics = self.train_step()?;
+        let total = self.config.train.total_steps;
+        let mut in_flight: Option<LaunchedStep> = None;
+        while self.step < total || in_flight.is_some() {
+            let done = match in_flight.take() {
+                Some(done) if self.may_queue_after(done.step) => {
+                    in_flight = Some(self.launch_logged()?);
+                    done
+                }
+                Some(done) => done,
+                None => {
+                    in_flight = Some(self.launch_logged()?);
+                    continue;
+                }
+            };
+            let metrics = self.finish_step(done)?;
             sink.record(&metrics)?;
             let control = hooks.on_step(&metrics);
-            let last = self.step == self.config.train.total_steps;
-            if let Some(root) = checkpoint_root
-                && self.sync.rank() == 0
-                && (last || (every > 0 && self.step.is_multiple_of(every)))
-            {
-                let url = self.save_checkpoint(root)?;
-                tracing::info!(step = self.step, %url, "checkpoint written");
-                // The new checkpoint is reported even when retention fails, then the error.
-                let retired = self.retire_checkpoints(root);
-                let retired_steps = retired.as_deref().unwrap_or(&[]);
-                hooks.on_checkpoint(self.step, &url, &metrics, retired_steps)?;
-                retired?;
-                sink.flush()?;
+            if in_flight.is_none() {
+                self.checkpoint_if_due(&metrics, checkpoint_root, sink, hooks)?;
             }
             if control == StepControl::Stop {
+                if let Some(last) = in_flight.take() {
+                    let metrics = self.finish_step(last)?;
+                    sink.record(&metrics)?;
+                    hooks.on_step(&metrics);
+                }
                 sink.flush()?;
                 return Ok(RunOutcome::Stopped { step: self.step });
             }
         }
         sink.flush()?;
         Ok(RunOutcome::Completed)
+    }
+
+    fn launch_logged(&mut self) -> anyhow::Result<LaunchedStep> {
+        let span = tracing::info_span!("step", step = self.step + 1);
+        let _entered = span.enter();
+        self.launch_step()
+    }
+
+    /// Whether the step after `step` may be queued before `step` is finished: never on the
+    /// host's path, nor after the last step or one a checkpoint is due at (the checkpoint
+    /// holds the state `step` leaves).
+    fn may_queue_after(&self, step: u64) -> bool {
+        let every = self.config.train.checkpoint_every;
+        let due =
+            step == self.config.train.total_steps || (every > 0 && step.is_multiple_of(every));
+        self.execution != StepExecution::Host && !due && self.step < self.config.train.total_steps
+    }
+
+    /// Writes the checkpoint due after the step of `metrics` (nothing in flight), applies
+    /// retention and reports both to `hooks`.
+    fn checkpoint_if_due(
+        &mut self,
+        metrics: &StepMetrics,
+        checkpoint_root: Option<&CheckpointRoot>,
+        sink: &mut dyn MetricsSink,
+        hooks: &mut dyn RunHooks,
+    ) -> anyhow::Result<()> {
+        let every = self.config.train.checkpoint_every;
+        let last = self.step == self.config.train.total_steps;
+        let Some(root) = checkpoint_root else {
+            return Ok(());
+        };
+        if self.sync.rank() != 0 || !(last || (every > 0 && self.step.is_multiple_of(every))) {
+            return Ok(());
+        }
+        let url = self.save_checkpoint(root)?;
+        tracing::info!(step = self.step, %url, "checkpoint written");
+        // The new checkpoint is reported even when retention fails, then the error.
+        let retired = self.retire_checkpoints(root);
+        let retired_steps = retired.as_deref().unwrap_or(&[]);
+        hooks.on_checkpoint(self.step, &url, metrics, retired_steps)?;
+        retired?;
+        sink.flush()?;
+        Ok(())
     }
 
     /// Writes online and EMA parameters, optimizer state, trainer state and config as one
@@ -886,35 +1108,29 @@ struct LossValues {
     pred: Option<f64>,
 }
 
-/// Reads a step's losses and gradient norm back in one transfer: the step's one host sync
-/// (each value read on its own would make the host wait for the GPU once more).
-fn read_step_values(losses: &Losses, clip: Option<&DeviceGradNorm>) -> anyhow::Result<StepValues> {
-    let scalar = |t: &Tensor| t.detach().to_kind(Kind::Double).reshape([1]);
-    let mut values = vec![scalar(&losses.total), scalar(&losses.act)];
-    values.extend(losses.geo.iter().chain(&losses.pred).map(scalar));
-    if let Some(clip) = clip {
-        values.extend([scalar(&clip.total), scalar(&clip.coef)]);
-    }
-    let read = Vec::<f64>::try_from(Tensor::cat(&values, 0))?;
-    let mut next = read.into_iter();
-    let mut take = || next.next().expect("one value a tensor above");
+/// A step's values as [`pack_values`] laid them out (read back in one transfer: each read
+/// on its own would make the host wait for the GPU once more), and found_inf where packed.
+fn unpack_values(read: &[f64], layout: ValuesLayout) -> (StepValues, Option<f64>) {
+    let mut next = read.iter().copied();
+    let mut take = || next.next().expect("one value a packed tensor");
     let (total, act) = (take(), take());
-    let geo = losses.geo.as_ref().map(|_| take());
-    let pred = losses.pred.as_ref().map(|_| take());
-    let grad_norm = match clip {
-        Some(_) => {
+    let geo = layout.geo.then(&mut take);
+    let pred = layout.pred.then(&mut take);
+    let grad_norm = match layout.clip {
+        true => {
             let total_norm = take();
             GradNorm {
                 total_norm,
                 clipped: take() < 1.0,
             }
         }
-        None => GradNorm {
+        false => GradNorm {
             total_norm: 0.0,
             clipped: false,
         },
     };
-    Ok(StepValues {
+    let found_inf = layout.found_inf.then(&mut take);
+    let values = StepValues {
         losses: LossValues {
             total,
             act,
@@ -922,7 +1138,23 @@ fn read_step_values(losses: &Losses, clip: Option<&DeviceGradNorm>) -> anyhow::R
             pred,
         },
         grad_norm,
-    })
+    };
+    (values, found_inf)
+}
+
+/// The shape of an SG-WAM batch, for FLOP counts.
+fn batch_shape(batch: &TrainingBatch) -> BatchShape {
+    BatchShape {
+        batch: batch.actions.size()[0],
+        sequence: batch.current.input_ids.size()[1],
+        patches_per_image: batch
+            .current
+            .image_grid_thw
+            .first()
+            .map_or(0, |[t, h, w]| t * h * w),
+        images_per_sample: (batch.current.image_grid_thw.len() as i64)
+            / batch.actions.size()[0].max(1),
+    }
 }
 
 fn mark(phases: &mut Option<PhaseTimer>, phase: &'static str) {
