@@ -284,8 +284,73 @@ fn load_inputs(
         bail!("a batch of the graph's shape holds other tensors than the graph's inputs");
     }
     for (to, from) in to.into_iter().zip(from) {
+        // A copy would broadcast a smaller batch into the buffers: refuse it.
+        if to.size() != from.size() || to.kind() != from.kind() {
+            bail!(
+                "a batch tensor of shape {:?} ({:?}) does not fit the graph's input {:?} ({:?})",
+                from.size(),
+                from.kind(),
+                to.size(),
+                to.kind()
+            );
+        }
         let from = upload(from, device);
         to.shallow_clone().f_copy_(&from)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::Trainer;
+    use crate::train::config::{DataConfig, TrainConfig};
+    use crate::train::model::ModelBatch;
+
+    /// What a replay relies on: a batch copied into another batch's buffers is, for the
+    /// step, that batch (every tensor the step reads is among the buffers, draws included),
+    /// and batches that can share buffers share a key.
+    #[test]
+    fn a_batch_loaded_into_a_graphs_input_buffers_trains_as_itself() {
+        let mut config = TrainConfig::demo();
+        config.train.batch_size = 2;
+        config.train.pad_tokens_to_multiple = 64;
+        config.data = DataConfig::Synthetic {
+            episodes: 8,
+            image_size: 32,
+            seed: 2,
+        };
+        let mut trainer = Trainer::new(config.clone(), Device::Cpu).unwrap();
+        let mut next = || match trainer.next_batch().unwrap() {
+            ModelBatch::SgWam(batch) => batch,
+            ModelBatch::Baseline(_) => unreachable!("an SG-WAM config"),
+        };
+        let (mut first, mut second) = (next(), next());
+        let policy = trainer.policy.expect_sgwam();
+        for batch in [&mut first, &mut second] {
+            batch.flow_draws = Some(policy.draw_flow(batch));
+        }
+        assert_eq!(first.shape_key(), second.shape_key());
+        let inputs = first.static_copy(Device::Cpu);
+        load_inputs(&inputs, &second, Device::Cpu).unwrap();
+        for (loaded, source) in inputs.tensors().into_iter().zip(second.tensors()) {
+            assert!(loaded.equal(source));
+        }
+        // The buffers are copies: loading did not write into the batch they came from.
+        assert!(!first.actions.equal(&second.actions));
+        assert!(!inputs.actions.equal(&first.actions));
+        let loss = |batch: &TrainingBatch| policy.losses(batch).unwrap().total.double_value(&[]);
+        assert_eq!(loss(&inputs), loss(&second));
+        // Another batch size is another shape.
+        let mut smaller = config;
+        smaller.train.batch_size = 1;
+        let mut other = Trainer::new(smaller, Device::Cpu).unwrap();
+        let ModelBatch::SgWam(mut single) = other.next_batch().unwrap() else {
+            unreachable!("an SG-WAM config")
+        };
+        single.flow_draws = Some(policy.draw_flow(&single));
+        assert_ne!(single.shape_key(), first.shape_key());
+        let error = load_inputs(&inputs, &single, Device::Cpu).unwrap_err();
+        assert!(error.to_string().contains("does not fit"), "{error}");
+    }
 }
