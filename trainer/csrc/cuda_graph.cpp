@@ -47,13 +47,16 @@ extern "C" {
 
 // Starts capturing the calling thread's work on `device` into a new graph; returns it, or
 // null with the reason in `err`. Thread-local capture: other threads (the data loader
-// pinning host memory) keep working meanwhile.
-void* sgwam_cuda_graph_begin(int device, char* err, size_t err_len) {
+// pinning host memory) keep working meanwhile. With `share` (another graph) the new one
+// allocates from that graph's memory pool instead of a pool of its own.
+void* sgwam_cuda_graph_begin(int device, void* share, char* err, size_t err_len) {
   try {
     auto graph = std::make_unique<Graph>(static_cast<c10::DeviceIndex>(device));
+    const c10::MempoolId_t pool =
+        share == nullptr ? c10::MempoolId_t{0, 0} : static_cast<Graph*>(share)->graph.pool();
     order(graph->outer, graph->side);
     graph->capturing.emplace(graph->side);
-    graph->graph.capture_begin({0, 0}, cudaStreamCaptureModeThreadLocal);
+    graph->graph.capture_begin(pool, cudaStreamCaptureModeThreadLocal);
     return graph.release();
   } catch (const std::exception& e) {
     report(e, err, err_len);

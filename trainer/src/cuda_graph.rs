@@ -28,13 +28,25 @@ impl CudaGraph {
     /// `work`'s result (its tensors are the graph's outputs: each replay rewrites them).
     /// Nothing `work` queues runs during capture: replay the graph to run it.
     pub fn capture<R>(device: Device, work: impl FnOnce() -> R) -> Result<(Self, R), AtenError> {
+        Self::capture_into(device, None, work)
+    }
+
+    /// [`Self::capture`] allocating from `share`'s memory pool (None: a pool of its own).
+    /// Graphs that share a pool must never run at once, and whatever one of them leaves for
+    /// later (its outputs) must stay allocated: the others' scratch may otherwise take it.
+    pub fn capture_into<R>(
+        device: Device,
+        share: Option<&CudaGraph>,
+        work: impl FnOnce() -> R,
+    ) -> Result<(Self, R), AtenError> {
         let Device::Cuda(index) = device else {
             return Err(failure(
                 "cuda_graph_capture",
                 format!("{device:?} is not a CUDA device"),
             ));
         };
-        imp::capture(index, work)
+        let share = share.map_or(std::ptr::null_mut(), |graph| graph.handle);
+        imp::capture(index, share, work)
     }
 
     /// Launches the captured work on the current stream.
@@ -109,7 +121,12 @@ mod imp {
     use crate::aten_ext::AtenError;
 
     unsafe extern "C" {
-        fn sgwam_cuda_graph_begin(device: c_int, err: *mut c_char, err_len: usize) -> *mut c_void;
+        fn sgwam_cuda_graph_begin(
+            device: c_int,
+            share: *mut c_void,
+            err: *mut c_char,
+            err_len: usize,
+        ) -> *mut c_void;
         fn sgwam_cuda_graph_end(graph: *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         fn sgwam_cuda_graph_replay(graph: *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         fn sgwam_cuda_graph_free(graph: *mut c_void);
@@ -128,10 +145,15 @@ mod imp {
         String::from_utf8_lossy(&err[..end]).into_owned()
     }
 
-    pub fn capture<R>(index: usize, work: impl FnOnce() -> R) -> Result<(CudaGraph, R), AtenError> {
+    pub fn capture<R>(
+        index: usize,
+        share: *mut c_void,
+        work: impl FnOnce() -> R,
+    ) -> Result<(CudaGraph, R), AtenError> {
         let mut err = vec![0u8; 4096];
-        let handle =
-            unsafe { sgwam_cuda_graph_begin(index as c_int, err.as_mut_ptr().cast(), err.len()) };
+        let handle = unsafe {
+            sgwam_cuda_graph_begin(index as c_int, share, err.as_mut_ptr().cast(), err.len())
+        };
         if handle.is_null() {
             return Err(failure("cuda_graph_capture", message(&err)));
         }
@@ -194,7 +216,11 @@ mod imp {
     use super::{CudaGraph, failure};
     use crate::aten_ext::AtenError;
 
-    pub fn capture<R>(_: usize, _: impl FnOnce() -> R) -> Result<(CudaGraph, R), AtenError> {
+    pub fn capture<R>(
+        _: usize,
+        _: *mut c_void,
+        _: impl FnOnce() -> R,
+    ) -> Result<(CudaGraph, R), AtenError> {
         Err(failure(
             "cuda_graph_capture",
             "this build's libtorch has no CUDA".into(),

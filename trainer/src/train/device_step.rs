@@ -239,7 +239,11 @@ impl StepGraphs {
             return device_step(policy, optimizer, sync, batch, mode, clip_norm);
         }
         let inputs = batch.static_copy(self.device);
-        let (graph, step) = CudaGraph::capture(self.device, || {
+        // One memory pool for every shape's graph: they replay one at a time, and what each
+        // keeps (its inputs and values) stays allocated, so their scratch can be shared and
+        // a few shapes cost about one step's activations, not one each.
+        let share = self.captured.values().next().map(|c| &c.graph);
+        let (graph, step) = CudaGraph::capture_into(self.device, share, || {
             device_step(policy, optimizer, sync, &inputs, mode, clip_norm)
         })
         .context("capturing the training step as a CUDA graph (train.cuda_graph)")?;
