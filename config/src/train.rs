@@ -484,15 +484,18 @@ mod tests {
         assert_eq!(ladder.model.action_expert.flow_samples, 16);
     }
 
+    /// The demo config with dotted overrides.
+    fn demo_with(pairs: &[(&str, &str)]) -> Result<TrainConfig, ConfigError> {
+        let pairs: Vec<(String, String)> = pairs
+            .iter()
+            .map(|(p, v)| (p.to_string(), v.to_string()))
+            .collect();
+        TrainConfig::demo().with_overrides(&pairs)
+    }
+
     #[test]
     fn a_captured_step_needs_sg_wam_and_the_fused_optimizer() {
-        let set = |pairs: &[(&str, &str)]| {
-            let pairs: Vec<(String, String)> = pairs
-                .iter()
-                .map(|(p, v)| (p.to_string(), v.to_string()))
-                .collect();
-            TrainConfig::demo().with_overrides(&pairs)
-        };
+        let set = demo_with;
         let on = ("train.cuda_graph", "true");
         assert!(set(&[on]).unwrap().train.cuda_graph);
         let err = set(&[on, ("optim.adamw.implementation", "per_parameter")]).unwrap_err();
@@ -526,13 +529,7 @@ mod tests {
 
     #[test]
     fn dotted_overrides_set_one_value_and_bad_ones_are_named() {
-        let set = |pairs: &[(&str, &str)]| {
-            let pairs: Vec<(String, String)> = pairs
-                .iter()
-                .map(|(p, v)| (p.to_string(), v.to_string()))
-                .collect();
-            TrainConfig::demo().with_overrides(&pairs)
-        };
+        let set = demo_with;
         let config = set(&[("optim.warmup_steps", "5"), ("model.kind", "pixel_resnet")]).unwrap();
         assert_eq!(config.optim.warmup_steps, 5);
         assert_eq!(config.model.kind, crate::baseline::PolicyKind::PixelResnet);

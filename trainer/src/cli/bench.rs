@@ -673,16 +673,13 @@ fn whole_step(
     clip_norm: f64,
 ) -> anyhow::Result<Tensor> {
     use sgwam_trainer::train::SingleProcess;
-    use sgwam_trainer::train::device_step::device_step;
+    use sgwam_trainer::train::device_step::{StepSettings, device_step};
 
-    let step = device_step(
-        policy,
-        optimizer,
-        &mut SingleProcess,
-        batch,
-        mode,
+    let settings = StepSettings {
+        checkpointing: mode,
         clip_norm,
-    )?;
+    };
+    let step = device_step(policy, optimizer, &mut SingleProcess, batch, settings)?;
     Ok(step.values.get(-1))
 }
 

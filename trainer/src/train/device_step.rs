@@ -28,6 +28,7 @@ use std::collections::{HashMap, HashSet};
 use anyhow::{Context, bail};
 use tch::{Device, Kind, Tensor};
 
+use super::config::TrainConfig;
 use super::grad_sync::GradientSync;
 use crate::cuda_graph::{CudaEvent, CudaGraph};
 use crate::optim::{AdamW, DeviceGradNorm, GatedUpdates, clip_grad_norm_on_device};
@@ -59,6 +60,23 @@ pub struct DeviceStep {
     pub layout: ValuesLayout,
 }
 
+/// What a step does besides its inputs: the configured activation checkpointing and the
+/// gradient norm it clips to.
+#[derive(Debug, Clone, Copy)]
+pub struct StepSettings {
+    pub checkpointing: ActivationCheckpointing,
+    pub clip_norm: f64,
+}
+
+impl StepSettings {
+    pub fn of(config: &TrainConfig) -> Self {
+        Self {
+            checkpointing: config.train.activation_checkpointing,
+            clip_norm: config.optim.grad_clip_norm,
+        }
+    }
+}
+
 /// [`model_half`], the gradients' all-reduce, clipping, and AdamW and the EMA update gated
 /// by found_inf: a whole step that never reads the device, at the rates
 /// [`AdamW::write_gated_lrs`] last wrote. The optimizer's host counts wait for
@@ -68,13 +86,12 @@ pub fn device_step(
     optimizer: &mut AdamW,
     sync: &mut dyn GradientSync,
     batch: &TrainingBatch,
-    mode: ActivationCheckpointing,
-    clip_norm: f64,
+    settings: StepSettings,
 ) -> anyhow::Result<DeviceStep> {
-    let losses = model_half(policy, optimizer, batch, mode)?;
+    let losses = model_half(policy, optimizer, batch, settings.checkpointing)?;
     let grads = optimizer.gradients()?;
     sync.all_reduce_mean(&grads)?;
-    let clip = clip_grad_norm_on_device(optimizer.params(), clip_norm)?
+    let clip = clip_grad_norm_on_device(optimizer.params(), settings.clip_norm)?
         .context("the step has no gradients")?;
     let found_inf = losses
         .total
@@ -213,8 +230,7 @@ impl StepGraphs {
         optimizer: &mut AdamW,
         sync: &mut dyn GradientSync,
         batch: &TrainingBatch,
-        mode: ActivationCheckpointing,
-        clip_norm: f64,
+        settings: StepSettings,
     ) -> anyhow::Result<DeviceStep> {
         let key = batch.shape_key();
         if let Some(captured) = self.captured.get(&key) {
@@ -236,7 +252,7 @@ impl StepGraphs {
                     "more batch shapes than train.cuda_graph_max_shapes: the others run eagerly"
                 );
             }
-            return device_step(policy, optimizer, sync, batch, mode, clip_norm);
+            return device_step(policy, optimizer, sync, batch, settings);
         }
         let inputs = batch.static_copy(self.device);
         // One memory pool for every shape's graph: they replay one at a time, and what each
@@ -244,7 +260,7 @@ impl StepGraphs {
         // a few shapes cost about one step's activations, not one each.
         let share = self.captured.values().next().map(|c| &c.graph);
         let (graph, step) = CudaGraph::capture_into(self.device, share, || {
-            device_step(policy, optimizer, sync, &inputs, mode, clip_norm)
+            device_step(policy, optimizer, sync, &inputs, settings)
         })
         .context("capturing the training step as a CUDA graph (train.cuda_graph)")?;
         let step =

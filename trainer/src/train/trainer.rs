@@ -12,7 +12,9 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
 use super::config::{DataConfig, DynamicsTokenGroup, Precision, TrainConfig};
-use super::device_step::{PendingValues, StepGraphs, ValuesLayout, device_step, pack_values};
+use super::device_step::{
+    PendingValues, StepGraphs, StepSettings, ValuesLayout, device_step, pack_values,
+};
 use super::flops::BatchShape;
 use super::generated::{GeneratedSource, GeneratedSourceConfig};
 use super::grad_sync::{GradientSync, SingleProcess};
@@ -521,25 +523,11 @@ impl Trainer {
         // Drawn before the step: a replayed graph reads its inputs and uploads nothing.
         batch.flow_draws = Some(policy.draw_flow(&batch));
         self.optimizer.write_gated_lrs()?;
-        let mode = self.config.train.activation_checkpointing;
-        let clip = self.config.optim.grad_clip_norm;
+        let settings = StepSettings::of(&self.config);
+        let (optimizer, sync) = (&mut self.optimizer, self.sync.as_mut());
         let step = match &mut self.graphs {
-            Some(graphs) => graphs.step(
-                policy,
-                &mut self.optimizer,
-                self.sync.as_mut(),
-                &batch,
-                mode,
-                clip,
-            )?,
-            None => device_step(
-                policy,
-                &mut self.optimizer,
-                self.sync.as_mut(),
-                &batch,
-                mode,
-                clip,
-            )?,
+            Some(graphs) => graphs.step(policy, optimizer, sync, &batch, settings)?,
+            None => device_step(policy, optimizer, sync, &batch, settings)?,
         };
         Ok(LaunchedValues::Pending(PendingValues::start(
             &step.values,
