@@ -30,11 +30,11 @@ def main(paths):
     if len(paths) != 3:
         raise SystemExit(__doc__)
     runs = [(path, first_line(path)) for path in paths]
-    print(f"{'run':<40} {'step ms':>9} {'model step ms':>14} {'graph':>6} {'shapes':>7}")
+    print(f"{'run':<40} {'step ms':>9} {'model step ms':>14} {'execution':>10} {'shapes':>7}")
     for path, line in runs:
         print(
             f"{path.rsplit('/', 1)[-1]:<40} {1e3 * line['step_s']:>9.1f} "
-            f"{1e3 * line['model_step_s']:>14.1f} {str(line.get('cuda_graph')):>6} "
+            f"{1e3 * line['model_step_s']:>14.1f} {str(line.get('step_execution')):>10} "
             f"{line.get('captured_shapes', 0):>7}"
         )
     reference = runs[0][1]["losses"]

@@ -15,7 +15,7 @@
 #            chunk and 64-token chunks, each UT transform, the fused chunk, and the transform
 #            alone, then at the ladder's small model's shape; then one Gated DeltaNet layer
 #            whole and stage by stage (sgwam-trainer gdn-bench)
-#   graph    the training step captured as a CUDA graph (train.cuda_graph) against the eager
+#   graph    the training step captured as a CUDA graph (train.step_execution: cuda_graph) against the eager
 #            step, batch GRAPH_BATCH (16), bf16: eager twice and captured once over the same
 #            GRAPH_STEPS (50) steps after the same seed, then the step times and the largest
 #            loss differences (bench/compare_losses.py): the graph's against the eager
@@ -185,12 +185,12 @@ if [[ $stages == *,graph,* ]]; then
   env_info >"$out/env.txt" 2>&1
   # Sequences padded to 64 tokens, so a few shapes cover every batch (each its own graph).
   for run in eager eager_again graph; do
-    graph=false
-    [ "$run" = graph ] && graph=true
+    execution=host
+    [ "$run" = graph ] && execution=cuda_graph
     log "graph: $run"
     timeout "$(within 150)" "$bin/sgwam-trainer" bench --device cuda --precision bf16 \
       --batch "${GRAPH_BATCH:-16}" --warmup 8 --steps "${GRAPH_STEPS:-50}" --checkpointing off \
-      --set train.pad_tokens_to_multiple=64 --set "train.cuda_graph=$graph" \
+      --set train.pad_tokens_to_multiple=64 --set "train.step_execution=$execution" \
       --json-out "$out/$run.jsonl" >"$out/$run.txt" 2>&1
     echo "rc=$?" >>"$out/$run.txt"
     pack graph

@@ -106,16 +106,31 @@ pub struct LoopConfig {
     pub pad_tokens_to_multiple: usize,
     /// Which activations the online forward keeps for the backward pass.
     pub activation_checkpointing: ActivationCheckpointing,
-    /// On a CUDA device, capture the whole SG-WAM step (both forward passes, backward,
-    /// clipping, AdamW, the EMA update) as a CUDA graph the second time each batch shape
-    /// comes, and replay it from then on: one launch a step instead of thousands. The step
-    /// then decides on the device whether to skip a non-finite step, and its losses are read
-    /// a step late (a run asked to stop ends after the step in flight). Needs the fused
-    /// AdamW (`optim.adamw.implementation` `auto` or `fused`); a CPU refuses it.
-    pub cuda_graph: bool,
-    /// How many batch shapes get a graph of their own (each keeps its activations' memory);
+    /// Where a step decides to skip a non-finite update, and so when the host reads its
+    /// values: `host` (the default) reads them at the step's end; `device` gates AdamW and
+    /// the EMA update on the device and reads them a step late; `cuda_graph` also captures
+    /// the whole SG-WAM step per batch shape as a CUDA graph and replays it (CUDA devices).
+    pub step_execution: StepExecution,
+    /// How many batch shapes get a graph of their own under `step_execution: cuda_graph`;
     /// later shapes run eagerly. `pad_tokens_to_multiple` keeps the shapes few.
     pub cuda_graph_max_shapes: usize,
+}
+
+/// Where a training step decides to skip a non-finite update (`train.step_execution`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StepExecution {
+    /// The host reads the losses and the gradient norm at the step's end and skips the
+    /// optimizer and EMA updates itself (any policy, any optimizer).
+    #[default]
+    Host,
+    /// The device decides: AdamW's update and counts and the EMA update are gated by a
+    /// non-finite flag, so the step reads nothing back; its values are read after the next
+    /// step is queued. SG-WAM with the fused AdamW.
+    Device,
+    /// `device`, each batch shape's step captured as a CUDA graph on its second batch and
+    /// replayed from then on: one launch a step instead of thousands. CUDA devices only.
+    CudaGraph,
 }
 
 /// How the policy computes.
@@ -168,7 +183,7 @@ impl Default for LoopConfig {
             preprocess_on_device: true,
             pad_tokens_to_multiple: 1,
             activation_checkpointing: ActivationCheckpointing::Off,
-            cuda_graph: false,
+            step_execution: StepExecution::Host,
             cuda_graph_max_shapes: 4,
         }
     }
@@ -351,7 +366,7 @@ impl TrainConfig {
                 "must be at least 1 (1 pads to the longest sequence only)".into(),
             ));
         }
-        self.check_cuda_graph()?;
+        self.check_step_execution()?;
         if self.train.total_steps == 0 {
             return Err(invalid("train.total_steps", "must be at least 1".into()));
         }
@@ -416,17 +431,19 @@ impl TrainConfig {
         Ok(())
     }
 
-    /// What `train.cuda_graph` needs of the rest of the config (the device is checked where
-    /// it is known, when the trainer starts).
-    fn check_cuda_graph(&self) -> Result<(), ConfigError> {
-        if !self.train.cuda_graph {
+    /// What a step decided on the device needs of the rest of the config (the device itself
+    /// is checked where it is known, when the trainer starts).
+    fn check_step_execution(&self) -> Result<(), ConfigError> {
+        let execution = self.train.step_execution;
+        if execution == StepExecution::Host {
             return Ok(());
         }
         if self.model.kind.is_baseline() {
             return Err(ConfigError::invalid(
-                "train.cuda_graph",
+                "train.step_execution",
                 format!(
-                    "captures SG-WAM's step; the {} baseline trains eagerly",
+                    "{execution:?} decides SG-WAM's step on the device; the {} baseline's \
+                     runs on the host",
                     self.model.kind.name()
                 ),
             ));
@@ -434,14 +451,14 @@ impl TrainConfig {
         if self.optim.adamw.implementation == AdamWImplementation::PerParameter {
             return Err(ConfigError::invalid(
                 "optim.adamw.implementation",
-                "train.cuda_graph needs the fused AdamW (auto or fused): its step reads the \
-                 learning rate and the skip flag from the device",
+                "train.step_execution other than host needs the fused AdamW (auto on a GPU, or \
+                 fused): its step reads the learning rate and the skip flag from the device",
             ));
         }
-        if self.train.cuda_graph_max_shapes == 0 {
+        if execution == StepExecution::CudaGraph && self.train.cuda_graph_max_shapes == 0 {
             return Err(ConfigError::invalid(
                 "train.cuda_graph_max_shapes",
-                "must be at least 1 with train.cuda_graph",
+                "must be at least 1 with train.step_execution: cuda_graph",
             ));
         }
         Ok(())
@@ -494,23 +511,29 @@ mod tests {
     }
 
     #[test]
-    fn a_captured_step_needs_sg_wam_and_the_fused_optimizer() {
+    fn a_step_decided_on_the_device_needs_sg_wam_and_the_fused_optimizer() {
         let set = demo_with;
-        let on = ("train.cuda_graph", "true");
-        assert!(set(&[on]).unwrap().train.cuda_graph);
-        let err = set(&[on, ("optim.adamw.implementation", "per_parameter")]).unwrap_err();
-        assert!(
-            err.to_string().contains("optim.adamw.implementation"),
-            "{err}"
-        );
-        let err = set(&[on, ("model.kind", "pixel_resnet")]).unwrap_err();
-        assert!(err.to_string().contains("train.cuda_graph"), "{err}");
-        let err = set(&[on, ("train.cuda_graph_max_shapes", "0")]).unwrap_err();
+        for value in ["device", "cuda_graph"] {
+            let on = ("train.step_execution", value);
+            let execution = set(&[on]).unwrap().train.step_execution;
+            assert_ne!(execution, StepExecution::Host);
+            let err = set(&[on, ("optim.adamw.implementation", "per_parameter")]).unwrap_err();
+            assert!(
+                err.to_string().contains("optim.adamw.implementation"),
+                "{err}"
+            );
+            let err = set(&[on, ("model.kind", "pixel_resnet")]).unwrap_err();
+            assert!(err.to_string().contains("train.step_execution"), "{err}");
+        }
+        let graph = ("train.step_execution", "cuda_graph");
+        let err = set(&[graph, ("train.cuda_graph_max_shapes", "0")]).unwrap_err();
         assert!(
             err.to_string().contains("train.cuda_graph_max_shapes"),
             "{err}"
         );
-        // Off, the other settings are free.
+        let err = set(&[("train.step_execution", "graph")]).unwrap_err();
+        assert!(err.to_string().contains("step_execution"), "{err}");
+        // On the host, the other settings are free.
         set(&[("optim.adamw.implementation", "per_parameter")]).unwrap();
     }
 

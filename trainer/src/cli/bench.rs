@@ -197,7 +197,7 @@ fn measure(
     let memory_used = device_memory_used(device);
     let allocator = allocator_stats(device, false);
 
-    // A step decided on the device (train.cuda_graph) has no phases to time: timing them
+    // A step decided on the device (train.step_execution) has no phases to time: timing them
     // would synchronise inside it. Its model step is the whole step.
     let host_step = trainer.step_execution() == StepExecution::Host;
     let (phases, syncs, ema_graph) = if host_step {
@@ -258,7 +258,7 @@ fn measure(
         "matmul_ceiling_tflops": matmul_ceiling_tflops,
         "mfu_of_matmul_ceiling": achieved / (matmul_ceiling_tflops * 1e12),
         "activation_checkpointing": config.train.activation_checkpointing,
-        "cuda_graph": config.train.cuda_graph,
+        "step_execution": config.train.step_execution,
         "captured_shapes": trainer.captured_shapes(),
         "prefetch_batches": config.train.prefetch_batches,
         "device_memory_used_bytes": memory_used,

@@ -14,7 +14,7 @@
 //!
 //! The NCCL calls are enqueued on the calling thread's current stream, the one tch's kernels
 //! go to: the legacy default stream (the null handle) in an eager step, the capture's side
-//! stream while a step is captured as a CUDA graph (`train.cuda_graph`), so the all-reduce
+//! stream while a step is captured as a CUDA graph (`train.step_execution: cuda_graph`), so the all-reduce
 //! becomes part of the graph. Either way they run after the backward kernels that produced
 //! the gradients and before the optimizer kernels that read them, with no host
 //! synchronisation in between.

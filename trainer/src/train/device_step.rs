@@ -1,5 +1,5 @@
 //! The training step with nothing read back inside it, and its CUDA graphs
-//! (`train.cuda_graph`).
+//! (`train.step_execution`: `device`, `cuda_graph`).
 //!
 //! The eager loop reads the losses and the gradient norm at the end of every step and skips
 //! a non-finite step on the host. Here the skip is decided on the device instead:
@@ -262,9 +262,9 @@ impl StepGraphs {
         let (graph, step) = CudaGraph::capture_into(self.device, share, || {
             device_step(policy, optimizer, sync, &inputs, settings)
         })
-        .context("capturing the training step as a CUDA graph (train.cuda_graph)")?;
+        .context("capturing the training step as a CUDA graph (train.step_execution)")?;
         let step =
-            step.context("capturing the training step as a CUDA graph (train.cuda_graph)")?;
+            step.context("capturing the training step as a CUDA graph (train.step_execution)")?;
         let updates = optimizer
             .gated_updates()
             .context("the captured step updated no parameter")?;

@@ -14,12 +14,11 @@ pub mod probe;
 pub mod store_source;
 pub mod trainer;
 
-pub use config::{Precision, TrainConfig};
+pub use config::{Precision, StepExecution, TrainConfig};
 pub use grad_sync::{GradientSync, SingleProcess};
 pub use metrics::{JsonlSink, MemorySink, MetricsSink, StepMetrics};
 pub use trainer::{
-    LaunchedStep, NoHooks, RunHooks, RunOutcome, SampleSource, StepControl, StepExecution, Trainer,
-    TrainerState,
+    LaunchedStep, NoHooks, RunHooks, RunOutcome, SampleSource, StepControl, Trainer, TrainerState,
 };
 #[cfg(test)]
 mod tests;

@@ -879,13 +879,16 @@ fn the_step_decided_on_the_device_trains_as_the_host_step_and_resumes_exactly() 
 fn a_captured_step_is_refused_off_cuda_and_a_device_step_needs_the_fused_optimizer() {
     use super::StepExecution;
     let mut config = small_config(2);
-    config.train.cuda_graph = true;
+    config.train.step_execution = super::StepExecution::CudaGraph;
     let err = Trainer::new(config.clone(), Device::Cpu)
         .err()
         .expect("no CUDA graph on a CPU")
         .to_string();
-    assert!(err.contains("train.cuda_graph"), "{err}");
-    config.train.cuda_graph = false;
+    assert!(
+        err.contains("cuda_graph") && err.contains("CUDA device"),
+        "{err}"
+    );
+    config.train.step_execution = super::StepExecution::Host;
     let mut trainer = Trainer::new(config, Device::Cpu).unwrap();
     // On a CPU `auto` is the per-parameter AdamW.
     let err = trainer

@@ -11,7 +11,7 @@ use anyhow::{Context, bail};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
-use super::config::{DataConfig, DynamicsTokenGroup, Precision, TrainConfig};
+use super::config::{DataConfig, DynamicsTokenGroup, Precision, StepExecution, TrainConfig};
 use super::device_step::{
     PendingValues, StepGraphs, StepSettings, ValuesLayout, device_step, pack_values,
 };
@@ -164,25 +164,10 @@ pub struct Trainer {
     normalizer: Option<sgwam_dataset::Normalizer>,
     /// Where a step's skip is decided and when its values are read.
     execution: StepExecution,
-    /// The step's CUDA graphs, with `train.cuda_graph`.
+    /// The step's CUDA graphs, with `train.step_execution: cuda_graph`.
     graphs: Option<StepGraphs>,
     /// When the last step was finished (for its throughput).
     last_finished: Option<Instant>,
-}
-
-/// Where a step decides to skip a non-finite update, and so when its values are read.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StepExecution {
-    /// The host reads the losses and the gradient norm at the step's end and skips the
-    /// optimizer and EMA updates itself (any policy, any optimizer).
-    Host,
-    /// The device decides ([`super::device_step`]), and the values are read when the step is
-    /// finished: [`Trainer::run`] finishes each step after queuing the next. SG-WAM with the
-    /// fused AdamW.
-    Device,
-    /// [`Self::Device`], each batch shape's step captured as a CUDA graph and replayed
-    /// (`train.cuda_graph`).
-    Graph,
 }
 
 /// A step queued on the device whose values are not read yet.
@@ -265,9 +250,8 @@ impl Trainer {
             sync,
         );
         trainer.trained_tokenizer = trained_tokenizer;
-        if trainer.config.train.cuda_graph {
-            trainer.set_step_execution(StepExecution::Graph)?;
-        }
+        let execution = trainer.config.train.step_execution;
+        trainer.set_step_execution(execution)?;
         Ok(trainer)
     }
 
@@ -338,31 +322,32 @@ impl Trainer {
         }
     }
 
-    /// How steps run: [`StepExecution::Graph`] is `train.cuda_graph`, which needs a CUDA
-    /// device; [`StepExecution::Device`] needs an SG-WAM policy and the fused AdamW on the
-    /// parameters' device (a CPU runs it with `optim.adamw.implementation: fused`).
+    /// How steps run (`train.step_execution`, which the trainer starts with):
+    /// [`StepExecution::CudaGraph`] needs a CUDA device; it and [`StepExecution::Device`]
+    /// need an SG-WAM policy and the fused AdamW on the parameters' device (a CPU runs it
+    /// with `optim.adamw.implementation: fused`).
     pub fn set_step_execution(&mut self, execution: StepExecution) -> anyhow::Result<()> {
         if execution != StepExecution::Host {
             let Policy::SgWam(policy) = &self.policy else {
                 bail!("a step decided on the device is SG-WAM's; a baseline trains on the host");
             };
             let device = policy.vs.device();
-            if execution == StepExecution::Graph && !device.is_cuda() {
+            if execution == StepExecution::CudaGraph && !device.is_cuda() {
                 bail!(
-                    "train.cuda_graph captures the step on a CUDA device; this run trains on \
-                     {device:?} (set train.cuda_graph: false)"
+                    "train.step_execution: cuda_graph captures the step on a CUDA device; this \
+                     run trains on {device:?} (device or host run anywhere)"
                 );
             }
             let implementation = self.config.optim.adamw.implementation;
             if implementation.resolve(device.is_cuda()) != AdamWImplementation::Fused {
                 bail!(
-                    "a step decided on the device needs the fused AdamW on {device:?}: set \
-                     optim.adamw.implementation: fused"
+                    "train.step_execution: {execution:?} needs the fused AdamW on {device:?}: \
+                     set optim.adamw.implementation: fused"
                 );
             }
         }
         self.graphs = match execution {
-            StepExecution::Graph => Some(StepGraphs::new(
+            StepExecution::CudaGraph => Some(StepGraphs::new(
                 self.policy.expect_sgwam().vs.device(),
                 self.config.train.cuda_graph_max_shapes,
             )),
@@ -418,7 +403,7 @@ impl Trainer {
         let lr = self.optimizer.group_lrs().into_iter().collect();
         let values = match self.execution {
             StepExecution::Host => self.host_step(&batch)?,
-            StepExecution::Device | StepExecution::Graph => self.queue_device_step(batch)?,
+            StepExecution::Device | StepExecution::CudaGraph => self.queue_device_step(batch)?,
         };
         self.step += 1;
         Ok(LaunchedStep {
@@ -514,7 +499,7 @@ impl Trainer {
     }
 
     /// Queues SG-WAM's step with the skip decided on the device (replayed from its graph
-    /// under [`StepExecution::Graph`]) and the copy of its values to the host.
+    /// under [`StepExecution::CudaGraph`]) and the copy of its values to the host.
     fn queue_device_step(&mut self, batch: ModelBatch) -> anyhow::Result<LaunchedValues> {
         let (Policy::SgWam(policy), ModelBatch::SgWam(mut batch)) = (&self.policy, batch) else {
             bail!("a step decided on the device needs an SG-WAM policy and batch");
@@ -580,7 +565,7 @@ impl Trainer {
     /// given (rank 0 only). The sink is flushed at every checkpoint, so the metrics of the
     /// steps a checkpoint holds are stored with it.
     ///
-    /// Where the device decides the skip ([`StepExecution::Device`], `Graph`), each step is
+    /// Where the device decides the skip ([`StepExecution::Device`], `CudaGraph`), each step is
     /// finished after the next one is queued, so the host reads nothing while the device
     /// could run: the metrics and hooks see a step once its successor is on its way. A step
     /// a checkpoint is due at, and the last, are finished before anything is queued after

@@ -1,16 +1,23 @@
 //! Data parallelism is right: two `sgwam-trainer train` processes with batch b over the TCP
-//! collective end with the parameters of one process with batch 2b (fp32 tolerance).
+//! collective end with the parameters of one process with batch 2b (fp32 tolerance), with the
+//! skip of a non-finite step decided on the host and on the device.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use sgwam_trainer::checkpoint::latest_valid;
+use sgwam_trainer::train::StepExecution;
 use tch::Tensor;
 
 const STEPS: u64 = 3;
 
-fn write_config(dir: &Path, batch_size: usize) -> PathBuf {
+fn write_config(dir: &Path, batch_size: usize, execution: StepExecution) -> PathBuf {
     let mut config = sgwam_trainer::train::TrainConfig::demo();
+    config.train.step_execution = execution;
+    if execution != StepExecution::Host {
+        // What a step decided on the device needs on a CPU.
+        config.optim.adamw.implementation = sgwam_config::adamw::AdamWImplementation::Fused;
+    }
     config.train.total_steps = STEPS;
     config.train.batch_size = batch_size;
     config.train.checkpoint_every = 0;
@@ -96,10 +103,21 @@ fn free_port() -> u16 {
 
 #[test]
 fn two_processes_with_batch_b_match_one_with_batch_2b() {
-    let root = std::env::temp_dir().join(format!("sgwam-dp-{}", std::process::id()));
+    pair_matches_single(StepExecution::Host);
+}
+
+/// The same where the device decides the skip: the all-reduce sits inside the step that
+/// reads nothing back, and each step is read after the next is queued.
+#[test]
+fn two_processes_deciding_on_the_device_match_one_with_batch_2b() {
+    pair_matches_single(StepExecution::Device);
+}
+
+fn pair_matches_single(execution: StepExecution) {
+    let root = std::env::temp_dir().join(format!("sgwam-dp-{execution:?}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
-    let single_config = write_config(&root.join("single"), 4);
-    let pair_config = write_config(&root.join("pair"), 2);
+    let single_config = write_config(&root.join("single"), 4, execution);
+    let pair_config = write_config(&root.join("pair"), 2, execution);
 
     let port = free_port();
     let mut single = train(&root.join("single"), &single_config, 0, 1, port);
@@ -129,8 +147,8 @@ fn two_processes_with_batch_b_match_one_with_batch_2b() {
     }
     let relative = (diff_sq / update_sq).sqrt();
     println!(
-        "after {STEPS} steps: |Δθ(2 x batch 2) − Δθ(1 x batch 4)| / |Δθ| = {relative:.3e} overall, \
-         worst tensor {:.3e} ({})",
+        "{execution:?}: after {STEPS} steps: |Δθ(2 x batch 2) − Δθ(1 x batch 4)| / |Δθ| = \
+         {relative:.3e} overall, worst tensor {:.3e} ({})",
         worst.0, worst.1
     );
     assert!(
