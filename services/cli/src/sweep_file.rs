@@ -135,18 +135,53 @@ mod tests {
                 ("demo_tokens_x_lambda_pred.yaml", 8),
                 ("module_ablation.yaml", 4),
                 ("null_action.yaml", 2),
+                ("small_module_ablation.yaml", 4),
+                ("small_token_count.yaml", 4),
                 ("token_count.yaml", 4),
             ]
         );
-        let tokens: Vec<&serde_json::Value> = trials[3]
-            .1
-            .iter()
-            .map(|t| &t["n_dynamics_tokens"])
-            .collect();
-        assert_eq!(tokens, [1, 4, 8, 16]);
-        let module = &trials[1].1;
-        assert_eq!(module[3]["geometry_enabled"], true);
-        assert_eq!(module[3]["world_model_enabled"], true);
+        for index in [4, 5] {
+            let tokens: Vec<&serde_json::Value> = trials[index]
+                .1
+                .iter()
+                .map(|t| &t["n_dynamics_tokens"])
+                .collect();
+            assert_eq!(tokens, [1, 4, 8, 16], "{}", trials[index].0);
+        }
+        for index in [1, 3] {
+            let module = &trials[index].1;
+            assert_eq!(module[3]["geometry_enabled"], true);
+            assert_eq!(module[3]["world_model_enabled"], true);
+        }
         assert_eq!(trials[2].1[1]["null_actions"], true);
+    }
+
+    /// The small-scale ablations train what the ladder's small SG-WAM row trained: their base
+    /// job resolves to the committed config's model and optimizer, at 12,000 steps of 64.
+    #[test]
+    fn the_small_ablations_base_is_the_ladders_small_sg_wam() {
+        let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples");
+        // With the teacher cache its command sets.
+        let cache = [("data.teacher_cache".to_string(), "/cache".to_string())];
+        let ladder = sgwam_config::TrainConfig::from_file_with_overrides(
+            &examples.join("ladder/sgwam_small.yaml"),
+            &cache,
+        )
+        .unwrap();
+        for name in ["small_module_ablation.yaml", "small_token_count.yaml"] {
+            let spec = read_sweep_file(&examples.join("sweeps").join(name)).unwrap();
+            let base = spec.base.expect("a base job");
+            let resolved = sgwam_config::proto::resolve_job(&base).unwrap();
+            assert_eq!(resolved.model, ladder.model, "{name}");
+            assert_eq!(resolved.optim, ladder.optim, "{name}");
+            assert_eq!(resolved.train.total_steps, 12_000);
+            assert_eq!(resolved.train.batch_size, ladder.train.batch_size);
+            assert_eq!(
+                resolved.train.prefetch_batches,
+                ladder.train.prefetch_batches
+            );
+            let evaluation = base.evaluation.expect("an evaluation");
+            assert_eq!(evaluation.episodes_per_task, 10);
+        }
     }
 }
