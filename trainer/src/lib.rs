@@ -49,6 +49,9 @@ pub mod train;
 pub mod vggt;
 pub mod weights;
 
+#[cfg(test)]
+mod test_support;
+
 pub use error::ModelError;
 
 /// The default device: the first CUDA device when libtorch sees one, else the CPU.

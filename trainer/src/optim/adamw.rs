@@ -554,6 +554,7 @@ mod tests {
     use tch::Kind;
 
     use super::*;
+    use crate::test_support::max_abs_diff;
 
     fn tensor(values: &[f32]) -> Tensor {
         Tensor::from_slice(values).set_requires_grad(true)
@@ -760,11 +761,7 @@ mod tests {
                 assert!(diff < 1e-6, "{kind:?}: fused {f:?} vs per-parameter {s:?}");
             }
             for (name, tensor) in &single_state {
-                let other = &fused_state[name];
-                let diff = (other.to_kind(Kind::Double) - tensor.to_kind(Kind::Double))
-                    .abs()
-                    .max()
-                    .double_value(&[]);
+                let diff = max_abs_diff(&fused_state[name], tensor);
                 assert!(diff < 1e-6, "{kind:?}: state `{name}` differs by {diff}");
             }
             // The lagging parameter took one step fewer, in both forms.
@@ -868,12 +865,8 @@ mod tests {
                 device_state.keys().collect::<Vec<_>>()
             );
             for (name, host) in &host_state {
-                let device = &device_state[name];
                 // The gated kernel reads its rate as float32.
-                let diff = (host.to_kind(Kind::Double) - device.to_kind(Kind::Double))
-                    .abs()
-                    .max()
-                    .double_value(&[]);
+                let diff = max_abs_diff(host, &device_state[name]);
                 assert!(diff < 1e-6, "{kind:?} {name}: max |diff| {diff}");
             }
             for (host, device) in host_params.iter().zip(&device_params) {

@@ -294,6 +294,7 @@ pub fn recurrent_gated_delta_rule(inputs: &DeltaRuleInputs) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_support::max_abs_diff;
     use tch::Device;
 
     fn random_inputs(seq_len: i64, seed: i64) -> [Tensor; 5] {
@@ -318,10 +319,6 @@ mod tests {
             g,
             beta,
         }
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-        (a - b).abs().max().double_value(&[])
     }
 
     #[test]

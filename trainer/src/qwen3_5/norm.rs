@@ -107,6 +107,7 @@ impl GatedRmsNorm {
 
 #[cfg(test)]
 mod tests {
+    use crate::test_support::max_abs_diff;
     use tch::{Device, Kind, Tensor, nn};
 
     use super::*;
@@ -115,13 +116,6 @@ mod tests {
     fn explicit_rms(x: &Tensor, eps: f64) -> Tensor {
         let x = x.to_kind(Kind::Float);
         &x / ((&x * &x).mean_dim(-1, true, Kind::Float) + eps).sqrt()
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-        (a.to_kind(Kind::Float) - b.to_kind(Kind::Float))
-            .abs()
-            .max()
-            .double_value(&[])
     }
 
     fn norms(dim: i64) -> (nn::VarStore, ZeroCenteredRmsNorm, GatedRmsNorm) {

@@ -825,10 +825,7 @@ fn the_step_decided_on_the_device_trains_as_the_host_step_and_resumes_exactly() 
     let (expected, actual) = (all_state(&host), all_state(&device));
     assert_eq!(expected.len(), actual.len());
     for (name, tensor) in &expected {
-        let diff = (tensor.to_kind(tch::Kind::Double) - actual[name].to_kind(tch::Kind::Double))
-            .abs()
-            .max()
-            .double_value(&[]);
+        let diff = crate::test_support::max_abs_diff(tensor, &actual[name]);
         assert!(diff < 1e-3, "{name} differs by {diff}");
     }
     // The step the device skipped changed nothing at all: parameters, EMA, moments, counts.
