@@ -868,8 +868,20 @@ fn the_step_decided_on_the_device_trains_as_the_host_step_and_resumes_exactly() 
         assert_eq!(sink.records.len() as u64, stopped);
         assert_eq!(trainer.state().optimizer_steps, stopped - 1);
     }
-    let _ = std::fs::remove_dir_all(&host_root);
-    let _ = std::fs::remove_dir_all(&device_root);
+    // Asked to stop after step 5, the device ends after step 6, which a checkpoint is due at:
+    // it is written.
+    let stop_root = scratch("device-stop");
+    let mut stopped = trainer(StepExecution::Device);
+    let outcome = stopped.run(
+        &mut MemorySink::default(),
+        Some(&CheckpointRoot::local(&stop_root)),
+        &mut StopAt(5),
+    );
+    assert_eq!(outcome.unwrap(), RunOutcome::Stopped { step: 6 });
+    assert_eq!(latest_valid(&stop_root).unwrap().unwrap().step, 6);
+    for root in [host_root, device_root, stop_root] {
+        let _ = std::fs::remove_dir_all(&root);
+    }
 }
 
 #[test]

@@ -384,9 +384,8 @@ impl Trainer {
     }
 
     /// Queues the next step. With [`StepExecution::Host`] it has run when this returns;
-    /// otherwise its values are read by [`Self::finish_step`], which must come before the
-    /// next launch but may come after the launch of the step after it only in
-    /// [`Self::run`]'s order.
+    /// otherwise [`Self::finish_step`] reads its values, before or after the next step is
+    /// queued (one may be queued ahead, as [`Self::run`] does, not two).
     pub fn launch_step(&mut self) -> anyhow::Result<LaunchedStep> {
         let started = Instant::now();
         tch::manual_seed(step_seed(
@@ -569,7 +568,8 @@ impl Trainer {
     /// finished after the next one is queued, so the host reads nothing while the device
     /// could run: the metrics and hooks see a step once its successor is on its way. A step
     /// a checkpoint is due at, and the last, are finished before anything is queued after
-    /// them. A run asked to stop ends after the step in flight, one step later than asked.
+    /// them. A run asked to stop ends after the step in flight, one step later than asked
+    /// (with that step's checkpoint where one is due).
     pub fn run(
         &mut self,
         sink: &mut dyn MetricsSink,
@@ -601,6 +601,7 @@ impl Trainer {
                     let metrics = self.finish_step(last)?;
                     sink.record(&metrics)?;
                     hooks.on_step(&metrics);
+                    self.checkpoint_if_due(&metrics, checkpoint_root, sink, hooks)?;
                 }
                 sink.flush()?;
                 return Ok(RunOutcome::Stopped { step: self.step });
