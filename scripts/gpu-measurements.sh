@@ -20,6 +20,10 @@
 #            GRAPH_STEPS (50) steps after the same seed, then the step times and the largest
 #            loss differences (bench/compare_losses.py): the graph's against the eager
 #            step's own run-to-run noise
+#   data     the host's side of the ladder's small SG-WAM (its config at batch 64) on a
+#            100-episode store: the loader, and 1 and 6 batch builders at once with one
+#            libtorch thread each (the pipeline's) and with one a core (libtorch's default);
+#            BIN_DIR must hold the data_bench example (target/release/examples/data_bench)
 #   small    the ladder's small SG-WAM step (bench/ladder-small-gpu.sh), and from
 #            BASELINE_BIN too
 #   ladder   a rung of the replication ladder (scripts/gpu-ladder.sh, configured by its own
@@ -109,6 +113,26 @@ if [[ $stages == *,delta,* ]]; then
   echo "rc=$?" >>"$out/gdn_layer.txt"
   cat "$out/gdn_layer.txt"
   pack delta
+fi
+
+if [[ $stages == *,data,* ]]; then
+  out=$work/data
+  mkdir -p "$out"
+  env_info >"$out/env.txt" 2>&1
+  log "data: the small SG-WAM's batches on the host"
+  store=$work/data-store
+  [ -f "$store/manifest.json" ] || timeout "$(within 120)" "$bin/sgwam-dataset" synth --out "$store" \
+    --episodes 100 --seed 0 --image-size 128 --threads "$(nproc)" --perturbation 0.05 \
+    --geometry-teacher 64 >"$out/synth.txt" 2>&1
+  cache=$(ls -d "$store"/teacher-cache/*/ | head -1)
+  for builders in 1 6; do
+    for threads in 1 "$(nproc)"; do
+      BUILDER_THREADS=$threads timeout "$(within 60)" "$bin/data_bench" examples/ladder/sgwam_small.yaml \
+        8 "$builders" "data.url=$store" "data.teacher_cache=${cache%/}" data.threads=12 \
+        2>&1 | tail -1 | tee -a "$out/data_bench.txt"
+    done
+  done
+  pack data
 fi
 
 if [[ $stages == *,small,* ]]; then

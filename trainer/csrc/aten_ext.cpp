@@ -9,6 +9,7 @@
 // C++ exceptions and writes the message into `err`, returning nonzero; Rust turns that into
 // an error (see trainer/src/aten_ext.rs).
 
+#include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/_foreach_add.h>
 #include <ATen/ops/_foreach_copy.h>
@@ -257,5 +258,17 @@ int sgwam_cuda_sync_debug(int mode, char* err, size_t err_len) {
 
 // The sync warnings counted since the last call.
 int64_t sgwam_cuda_syncs_take() { return sync_counter().count.exchange(0); }
+
+// Limits ATen's operators on the calling thread to `threads` threads and returns how many they
+// had (0 where libtorch runs without OpenMP). OpenMP's team size is a setting of each thread,
+// which ATen takes from the process-wide count at the thread's first operator; asking for it
+// here runs that set-up first, so it does not undo the limit later.
+int sgwam_intra_op_threads_here(int threads) {
+  const int before = at::get_num_threads();
+  auto set = reinterpret_cast<void (*)(int)>(dlsym(RTLD_DEFAULT, "omp_set_num_threads"));
+  if (set == nullptr) return 0;
+  set(threads);
+  return before;
+}
 
 }  // extern "C"

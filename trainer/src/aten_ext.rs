@@ -119,6 +119,7 @@ unsafe extern "C" {
         err_len: usize,
     ) -> c_int;
     fn sgwam_cuda_syncs_take() -> i64;
+    fn sgwam_intra_op_threads_here(threads: c_int) -> c_int;
     fn sgwam_delta_rule_single_chunk(
         query: *const C_tensor,
         key: *const C_tensor,
@@ -391,6 +392,15 @@ pub fn cuda_syncs_take() -> i64 {
     unsafe { sgwam_cuda_syncs_take() }
 }
 
+/// Runs libtorch's operators on the calling thread with `threads` threads (the rest of the
+/// process keeps its count) and returns how many they had, 0 where libtorch has no OpenMP.
+/// For threads that run at once, each its own piece of work: with one team of one thread a
+/// core each, they contend for the cores instead of sharing them.
+pub fn intra_op_threads_here(threads: usize) -> usize {
+    let threads = threads.clamp(1, c_int::MAX as usize) as c_int;
+    unsafe { sgwam_intra_op_threads_here(threads) }.max(0) as usize
+}
+
 /// The gated delta rule over one chunk with a zero initial state, as one autograd function
 /// (`trainer/csrc/delta_rule.cpp`: the matrix products and, on CUDA, two kernels of its own
 /// compiled at run time): `query`, `key` `[N, C, d_k]` (normalised and scaled), `value`
@@ -457,6 +467,22 @@ mod tests {
     use tch::{Device, Kind};
 
     use super::*;
+
+    #[test]
+    fn a_thread_limits_its_own_intra_op_threads_only() {
+        let process = tch::get_num_threads();
+        let (before, after) = std::thread::spawn(|| {
+            let before = intra_op_threads_here(1);
+            // An operator big enough to be split, then the count it would split into.
+            let _ = Tensor::ones([1 << 20], (Kind::Float, Device::Cpu)).sum(Kind::Float);
+            (before, tch::get_num_threads())
+        })
+        .join()
+        .unwrap();
+        assert_eq!(before, process as usize, "libtorch here runs on OpenMP");
+        assert_eq!(after, 1);
+        assert_eq!(tch::get_num_threads(), process);
+    }
 
     fn randn(shape: &[i64]) -> Tensor {
         Tensor::randn(shape, (Kind::Float, Device::Cpu))

@@ -186,7 +186,13 @@ fn read_ahead(
         let builder = Arc::clone(&builder);
         let handle = std::thread::Builder::new()
             .name("sgwam-batch".into())
-            .spawn(move || build(&builder, samples, cursor, device))
+            .spawn(move || {
+                // Builders run `depth` at once: one libtorch thread each shares the cores
+                // instead of starting a team of one a core each (25 % slower alone on two
+                // cores, docs/measurements.md).
+                crate::aten_ext::intra_op_threads_here(1);
+                build(&builder, samples, cursor, device)
+            })
             .expect("spawning a batch-building thread");
         building.push_back(handle);
         if building.len() >= depth.max(1) {
