@@ -99,3 +99,49 @@ fn the_bench_reports_phases_and_what_a_step_runs() {
     assert!(search["first_failure"].is_null(), "{search}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The bench of a step decided on the device (what the GPU script's graph stage runs with
+/// `cuda_graph`): no phases to time inside it, so its model step is the whole step, and its
+/// losses are the steps' own.
+#[test]
+fn the_bench_times_a_step_decided_on_the_device_whole() {
+    let dir = std::env::temp_dir().join(format!("sgwam-bench-device-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut config = sgwam_trainer::train::TrainConfig::demo();
+    config.optim.adamw.implementation = sgwam_trainer::optim::adamw::AdamWImplementation::Fused;
+    config.data = sgwam_trainer::train::config::DataConfig::Synthetic {
+        episodes: 2,
+        image_size: 32,
+        seed: 1,
+    };
+    let config_path = dir.join("config.yaml");
+    std::fs::write(&config_path, serde_yaml::to_string(&config).unwrap()).unwrap();
+    let json_out = dir.join("bench.jsonl");
+    let output = Command::new(env!("CARGO_BIN_EXE_sgwam-trainer"))
+        .args(["bench", "--device", "cpu", "--precision", "fp32"])
+        .args(["--batch", "2", "--warmup", "1", "--steps", "3"])
+        .args(["--set", "train.step_execution=device", "--config"])
+        .arg(&config_path)
+        .arg("--json-out")
+        .arg(&json_out)
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    let text = std::fs::read_to_string(&json_out).unwrap();
+    let line: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    assert_eq!(line["step_execution"], "device", "{line}");
+    assert_eq!(line["captured_shapes"], 0, "{line}");
+    assert_eq!(line["model_step_s"], line["step_s"], "{line}");
+    let losses = line["losses"].as_array().unwrap();
+    assert_eq!(losses.len(), 3, "{line}");
+    assert!(
+        losses
+            .iter()
+            .all(|l| l.as_f64().is_some_and(f64::is_finite)),
+        "{line}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
