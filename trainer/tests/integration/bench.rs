@@ -2,16 +2,16 @@
 //! with its phases, FLOPs and the profiler's count of what a step runs, and the search for
 //! the largest batch that runs.
 
+use std::path::PathBuf;
 use std::process::Command;
 
-#[test]
-fn the_bench_reports_phases_and_what_a_step_runs() {
-    let dir = std::env::temp_dir().join(format!("sgwam-bench-cli-{}", std::process::id()));
+/// A fresh folder holding the demo config on two generated episodes with the fused AdamW,
+/// which the step gated on the device needs (a CPU defaults to the per-parameter update).
+fn toy_config(name: &str) -> (PathBuf, PathBuf) {
+    let dir = std::env::temp_dir().join(format!("sgwam-bench-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let mut config = sgwam_trainer::train::TrainConfig::demo();
-    // The fused AdamW, which the step gated on the device needs (a CPU defaults to the
-    // per-parameter update).
     config.optim.adamw.implementation = sgwam_trainer::optim::adamw::AdamWImplementation::Fused;
     config.data = sgwam_trainer::train::config::DataConfig::Synthetic {
         episodes: 2,
@@ -20,41 +20,49 @@ fn the_bench_reports_phases_and_what_a_step_runs() {
     };
     let config_path = dir.join("config.yaml");
     std::fs::write(&config_path, serde_yaml::to_string(&config).unwrap()).unwrap();
+    (dir, config_path)
+}
+
+/// `sgwam-trainer bench` on the CPU in fp32 over `config` with `sizes` and `more` flags: its
+/// JSON lines and its standard error.
+fn bench_lines(
+    dir: &std::path::Path,
+    config: &std::path::Path,
+    sizes: &[&str],
+    more: &[&str],
+) -> (Vec<serde_json::Value>, String) {
     let json_out = dir.join("bench.jsonl");
     let output = Command::new(env!("CARGO_BIN_EXE_sgwam-trainer"))
-        .args([
-            "bench",
-            "--device",
-            "cpu",
-            "--precision",
-            "fp32",
-            "--batch",
-            "2",
-        ])
-        .args([
-            "--warmup",
-            "1",
-            "--steps",
-            "1",
-            "--largest-batch-up-to",
-            "4",
-            "--capture-model-step",
-            "--config",
-        ])
-        .arg(&config_path)
+        .args(["bench", "--device", "cpu", "--precision", "fp32"])
+        .args(sizes)
+        .args(more)
+        .arg("--config")
+        .arg(config)
         .arg("--json-out")
         .arg(&json_out)
         .env("OMP_NUM_THREADS", "1")
         .output()
         .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
     assert!(output.status.success(), "{stderr}");
     let text = std::fs::read_to_string(&json_out).unwrap();
-    let lines: Vec<serde_json::Value> = text
+    let lines = text
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    assert_eq!(lines.len(), 2, "{text}");
+    (lines, stderr)
+}
+
+#[test]
+fn the_bench_reports_phases_and_what_a_step_runs() {
+    let (dir, config_path) = toy_config("cli");
+    let (lines, stderr) = bench_lines(
+        &dir,
+        &config_path,
+        &["--batch", "2", "--warmup", "1", "--steps", "1"],
+        &["--largest-batch-up-to", "4", "--capture-model-step"],
+    );
+    assert_eq!(lines.len(), 2, "{lines:?}");
     let line = &lines[0];
     assert_eq!(line["batch"], 2);
     assert!(line["flops_per_step"].as_f64().unwrap() > 0.0, "{line}");
@@ -105,33 +113,14 @@ fn the_bench_reports_phases_and_what_a_step_runs() {
 /// losses are the steps' own.
 #[test]
 fn the_bench_times_a_step_decided_on_the_device_whole() {
-    let dir = std::env::temp_dir().join(format!("sgwam-bench-device-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let mut config = sgwam_trainer::train::TrainConfig::demo();
-    config.optim.adamw.implementation = sgwam_trainer::optim::adamw::AdamWImplementation::Fused;
-    config.data = sgwam_trainer::train::config::DataConfig::Synthetic {
-        episodes: 2,
-        image_size: 32,
-        seed: 1,
-    };
-    let config_path = dir.join("config.yaml");
-    std::fs::write(&config_path, serde_yaml::to_string(&config).unwrap()).unwrap();
-    let json_out = dir.join("bench.jsonl");
-    let output = Command::new(env!("CARGO_BIN_EXE_sgwam-trainer"))
-        .args(["bench", "--device", "cpu", "--precision", "fp32"])
-        .args(["--batch", "2", "--warmup", "1", "--steps", "3"])
-        .args(["--set", "train.step_execution=device", "--config"])
-        .arg(&config_path)
-        .arg("--json-out")
-        .arg(&json_out)
-        .env("OMP_NUM_THREADS", "1")
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "{stderr}");
-    let text = std::fs::read_to_string(&json_out).unwrap();
-    let line: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    let (dir, config_path) = toy_config("device");
+    let (lines, _) = bench_lines(
+        &dir,
+        &config_path,
+        &["--batch", "2", "--warmup", "1", "--steps", "3"],
+        &["--set", "train.step_execution=device"],
+    );
+    let line = &lines[0];
     assert_eq!(line["step_execution"], "device", "{line}");
     assert_eq!(line["captured_shapes"], 0, "{line}");
     assert_eq!(line["model_step_s"], line["step_s"], "{line}");
