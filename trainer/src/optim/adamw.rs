@@ -192,18 +192,8 @@ impl AdamW {
         let _guard = tch::no_grad_guard();
         self.reattach_flat_gradients()?;
         self.cast_flat_gradients()?;
-        let AdamWConfig {
-            beta1, beta2, eps, ..
-        } = self.config;
         for group in &mut self.groups {
-            let (lr, weight_decay) = (group.lr, group.weight_decay);
-            let hyper = Hyper {
-                lr,
-                weight_decay,
-                beta1,
-                beta2,
-                eps,
-            };
+            let hyper = group.hyper(&self.config);
             let device = group.params.first().map(|s| s.param.device());
             let implementation = self
                 .config
@@ -237,9 +227,6 @@ impl AdamW {
         let _guard = tch::no_grad_guard();
         self.reattach_flat_gradients()?;
         self.cast_flat_gradients()?;
-        let AdamWConfig {
-            beta1, beta2, eps, ..
-        } = self.config;
         let counts = found_inf.f_neg()?.f_add_scalar(1.0)?;
         let mut updated = Vec::new();
         for (index, group) in self.groups.iter_mut().enumerate() {
@@ -263,13 +250,7 @@ impl AdamW {
                 ),
             })?;
             let lr = lr.shallow_clone();
-            let hyper = Hyper {
-                lr: group.lr,
-                weight_decay: group.weight_decay,
-                beta1,
-                beta2,
-                eps,
-            };
+            let hyper = group.hyper(&self.config);
             let gate = Gate {
                 kernel: DeviceGate { lr: &lr, found_inf },
                 counts: &counts,
@@ -383,6 +364,19 @@ impl AdamW {
     fn group_names(&self) -> String {
         let names: Vec<&str> = self.groups.iter().map(|g| g.name.as_str()).collect();
         names.join(", ")
+    }
+}
+
+impl Group {
+    /// The scalars of this group's update at its current rate.
+    fn hyper(&self, config: &AdamWConfig) -> Hyper {
+        Hyper {
+            lr: self.lr,
+            weight_decay: self.weight_decay,
+            beta1: config.beta1,
+            beta2: config.beta2,
+            eps: config.eps,
+        }
     }
 }
 
